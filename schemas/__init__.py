@@ -32,6 +32,12 @@ __all__ = [
     "REPLICAS",
     "REPLICA_PARAMS",
     "CANDIDATE_LABELS",
+    "PFC_PREDICTIONS",
+    "SCENE_PREDICTIONS",
+    "REPLICA_PREDICTIONS",
+    "METRICS",
+    "COMPARISONS",
+    "ACCEPTANCE",
     "DATASETS",
     "descriptors_schema",
     "disc_size",
@@ -374,9 +380,132 @@ STABLE_POSES = DatasetSpec(
     ),
 )
 
+# --- dataset stages (METHODS A5, D, E): predictions, metrics, tests -------------------------
+
+PFC_PREDICTIONS = DatasetSpec(
+    name="pfc_predictions",
+    version="1.0",
+    format="parquet",
+    description="Out-of-fold PFC predictions of the patch-pair regression and its baselines (METHODS A5).",
+    schema=pa.schema(
+        [
+            ("grasp_id", pa.int64()),
+            ("object_id", pa.string()),  # the cluster: outer folds never split an object
+            ("fold", pa.int32()),  # outer fold whose test part holds the row
+            ("model", pa.string()),  # "forest", "median", "antipodality_line"
+            ("pfc", pa.float64()),  # label: S/N of the Monte-Carlo trials
+            ("n_samples", pa.int32()),
+            ("prediction", pa.float64()),
+        ]
+    ),
+)
+
+SCENE_PREDICTIONS = DatasetSpec(
+    name="scene_predictions",
+    version="1.0",
+    format="parquet",
+    description="Out-of-fold feasibility scores of the scene forest and its baselines (METHODS D, E).",
+    schema=pa.schema(
+        [
+            ("candidate_id", pa.int64()),
+            ("frame_id", pa.string()),  # the cluster: outer folds never split a scene
+            ("fold", pa.int32()),
+            ("model", pa.string()),  # "forest", "forest_uncalibrated", "logistic", "svm_rbf", "xgboost", "sklearn_rf"
+            ("label", pa.bool_()),  # candidate_labels.feasible
+            ("score", pa.float64()),  # probability of feasibility in [0, 1]
+            ("clearance_m", pa.float64()),  # descriptor clearance_min (acceptance input)
+            ("reach_margin_m", pa.float64()),  # distance inside the reach shell (acceptance input)
+        ]
+    ),
+)
+
+REPLICA_PREDICTIONS = DatasetSpec(
+    name="replica_predictions",
+    version="1.0",
+    format="parquet",
+    description="Forest scores of test candidates under each perturbation condition (METHODS E robustness).",
+    schema=pa.schema(
+        [
+            ("candidate_id", pa.int64()),
+            ("frame_id", pa.string()),
+            ("fold", pa.int32()),
+            ("replica", pa.int32()),  # -1 for the clean frame
+            ("condition", pa.string()),  # "clean", "lighting", "depth_dropout", "calibration", "all"
+            ("label", pa.bool_()),
+            ("score", pa.float64()),  # calibrated forest probability
+        ]
+    ),
+)
+
+METRICS = DatasetSpec(
+    name="metrics",
+    version="1.0",
+    format="parquet",
+    description="Metrics with 95 % cluster-bootstrap intervals, per path, model and condition (METHODS E).",
+    schema=pa.schema(
+        [
+            ("path", pa.string()),  # "scene" or "pfc"
+            ("model", pa.string()),
+            ("condition", pa.string()),  # "clean" unless a perturbation condition
+            ("metric", pa.string()),  # accuracy, precision, recall, f1, roc_auc, ece_width, ece_freq, brier, mae, weighted_auc
+            ("value", pa.float64()),
+            ("ci_low", pa.float64()),
+            ("ci_high", pa.float64()),
+            ("n_rows", pa.int64()),
+            ("n_clusters", pa.int64()),
+            ("n_resamples", pa.int32()),
+        ]
+    ),
+)
+
+COMPARISONS = DatasetSpec(
+    name="comparisons",
+    version="1.0",
+    format="parquet",
+    description="Paired exact sign-flip tests on per-cluster differences, Holm-corrected per family.",
+    schema=pa.schema(
+        [
+            ("path", pa.string()),
+            ("family", pa.string()),  # the Holm family, e.g. "scene:brier"
+            ("model", pa.string()),  # compared against the reference
+            ("reference", pa.string()),
+            ("metric", pa.string()),  # per-cluster metric differenced (model - reference)
+            ("mean_difference", pa.float64()),
+            ("p_value", pa.float64()),
+            ("p_holm", pa.float64()),
+            ("n_clusters", pa.int64()),
+            ("exact", pa.bool_()),
+        ]
+    ),
+)
+
+ACCEPTANCE = DatasetSpec(
+    name="acceptance",
+    version="1.0",
+    format="parquet",
+    description="Coverage and accepted precision at acceptance thresholds, with Wilson intervals.",
+    schema=pa.schema(
+        [
+            ("model", pa.string()),
+            ("threshold", pa.float64()),
+            ("n", pa.int64()),
+            ("n_accepted", pa.int64()),
+            ("n_true_accepted", pa.int64()),
+            ("coverage", pa.float64()),  # accepted / all candidates
+            ("coverage_low", pa.float64()),
+            ("coverage_high", pa.float64()),
+            ("accepted_precision", pa.float64()),  # feasible among accepted (NaN if none)
+            ("precision_low", pa.float64()),
+            ("precision_high", pa.float64()),
+        ]
+    ),
+)
+
 DATASETS: dict[str, DatasetSpec] = {
     s.name: s for s in (OBJECTS, GRASPS, ROBUSTNESS, PATCHES, PATCH_PAIRS, QUARANTINE, STABLE_POSES, FRAMES,
-                        CANDIDATES, DESCRIPTORS, REPLICAS, REPLICA_PARAMS, CANDIDATE_LABELS)
+                        CANDIDATES, DESCRIPTORS, REPLICAS, REPLICA_PARAMS, CANDIDATE_LABELS,
+                        PFC_PREDICTIONS, SCENE_PREDICTIONS, REPLICA_PREDICTIONS, METRICS, COMPARISONS,
+                        ACCEPTANCE)
 }
 
 
