@@ -86,14 +86,38 @@ def _summary(store_root: str, result) -> str:
         rule = result.manifest["params"].get("grasps", {}).get("contact_rule")
         lines.append("               (wider than the gripper opening everywhere"
                      + (", or thin walls: try --set grasps.contact_rule=outermost)" if rule == "first_exit" else ")"))
-    computed = {k: v["computed"] for k, v in result.manifest["stages"].items()}
+    lines += _model_lines(store, cur, result.manifest)
+    computed = {k: v["computed"] for k, v in result.manifest["stages"].items() if "computed" in v}
     lines.append("  computed     " + ", ".join(f"{k} {v}" for k, v in computed.items()))
+    done = {k: v["status"] + (" (cached)" if v.get("cached") else "")
+            for k, v in result.manifest["stages"].items() if "computed" not in v}
+    if done:
+        lines.append("  models       " + ", ".join(f"{k} {v}" for k, v in done.items()))
     lines.append(f"  wall time    {result.manifest['timings']['total_s']:.1f} s")
     lines.append(f"  store        {store.root}")
     lines.append(f"  manifest     {result.manifest_path}")
     lines.append(f"  query        graspforge query --store {store_root} "
                  "\"SELECT object_id, count(*) AS n, avg(pfc) AS pfc FROM robustness GROUP BY 1 ORDER BY 3 DESC\"")
     return "\n".join(lines)
+
+
+def _model_lines(store, cur: dict, manifest: dict) -> list[str]:
+    """Headline metrics with their 95 % intervals, and why a model stage was skipped."""
+    lines = []
+    if "metrics" in cur and cur["metrics"]["rows"]:
+        m = store.read_dataset("metrics", cur["metrics"]).to_pylist()
+        pick = {("scene", "forest", "clean", "f1"), ("scene", "forest", "clean", "roc_auc"),
+                ("scene", "forest", "clean", "ece_width"), ("pfc", "forest", "clean", "mae"),
+                ("pfc", "forest", "clean", "weighted_auc"), ("pfc", "median", "clean", "mae")}
+        for r in m:
+            if (r["path"], r["model"], r["condition"], r["metric"]) in pick:
+                lines.append(f"  {r['path']:<5} {r['model']:<7} {r['metric']:<12} {r['value']:.3f} "
+                             f"[{r['ci_low']:.3f}, {r['ci_high']:.3f}]  ({r['n_clusters']} "
+                             f"{'scenes' if r['path'] == 'scene' else 'objects'})")
+    for name, st in manifest["stages"].items():
+        if st.get("status") == "skipped":
+            lines.append(f"  {name:<12} skipped: {st.get('reason', '')}")
+    return lines
 
 
 def _cmd_run(args) -> int:
@@ -119,6 +143,14 @@ def _cmd_run(args) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     print(_summary(args.store, result))
+    if not args.no_report:
+        from .report import build_report
+
+        try:
+            print(f"  report       {build_report(args.store, result.run_id)}")
+        except Exception as exc:  # the run is committed; a report failure must not hide that
+            print(f"warning: the report could not be written ({exc}); "
+                  f"retry with `graspforge report --store {args.store}`", file=sys.stderr)
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps({
             "run_id": result.run_id, "committed": result.committed,
@@ -156,6 +188,18 @@ def _cmd_query(args) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     print(format_result(cols, rows, args.format))
+    return 0
+
+
+def _cmd_report(args) -> int:
+    from .report import build_report
+
+    try:
+        path = build_report(args.store, args.run_id, out=args.out)
+    except (FileNotFoundError, KeyError, ValueError) as exc:
+        print(f"error: {exc.args[0] if exc.args else exc}", file=sys.stderr)
+        return 1
+    print(path)
     return 0
 
 
@@ -214,6 +258,7 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--strict", action="store_true", help="fail (exit 3) if any entry is quarantined")
     r.add_argument("--quiet", action="store_true", help="no progress bars")
     r.add_argument("--summary-json", help="also write a machine-readable run summary here")
+    r.add_argument("--no-report", action="store_true", help="do not write the run's HTML report")
     r.set_defaults(func=_cmd_run)
 
     s = sub.add_parser("status", help="what a run would compute")
@@ -225,6 +270,12 @@ def _parser() -> argparse.ArgumentParser:
     q.add_argument("--format", choices=("table", "csv", "json"), default="table")
     q.add_argument("sql")
     q.set_defaults(func=_cmd_query)
+
+    rp = sub.add_parser("report", help="write the HTML report of a run (default: the committed one)")
+    rp.add_argument("run_id", nargs="?", help="run id (see store/runs/); default: the run that committed")
+    rp.add_argument("--store", required=True)
+    rp.add_argument("--out", help="output file (default: store/runs/RUN/report.html)")
+    rp.set_defaults(func=_cmd_report)
 
     c = sub.add_parser("catalog", help="list, describe or validate a catalog")
     c.add_argument("action", choices=("list", "describe", "validate"))

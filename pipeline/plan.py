@@ -20,6 +20,7 @@ from graspforge import schemas
 
 from .catalog import CatalogSpec, FrameEntry, GraspSource, MeshEntry, SceneSource
 from .hashing import canonical_json, digest, sha256_file, sha256_hex
+from .dataset_stages import DatasetStage, build_dataset_params, dataset_stages, resolve_dataset_stages
 from .registry import Stage, build_params, gripper_spec, resolve_stages
 from .seeds import unit_rng
 from .store import Store
@@ -93,6 +94,11 @@ class Plan:
     grasp_sources: dict[str, GraspSource] = field(default_factory=dict)
     quarantine: list[QuarantineRow] = field(default_factory=list)
     gripper: Any = None
+    dataset_stages: list[DatasetStage] = field(default_factory=list)
+    dataset_params: dict[str, Any] = field(default_factory=dict)
+
+    def stage(self, name: str) -> Stage:
+        return next(s for s in self.stages if s.name == name)
 
     def entries_of(self, stage: Stage) -> list[str]:
         """Entry ids the stage has a unit for, sorted."""
@@ -145,14 +151,22 @@ def _user_grasp_fingerprints(src: GraspSource, known: set[str]) -> tuple[dict[st
 def make_plan(catalog: CatalogSpec, store: Store, *, seed: int, only: list[str] | None = None,
               overrides: dict[str, dict[str, Any]] | None = None) -> Plan:
     """Resolve stages, params and keys, and find which units the store lacks."""
-    stages = resolve_stages(only)
+    ds_table = dataset_stages()
+    if only:
+        named = [s for s in only if s in ds_table]
+        ds = resolve_dataset_stages(named) if named else []
+        entry_only = [s for s in only if s not in ds_table] + [n for d in ds for n in d.needs]
+    else:
+        ds, entry_only = resolve_dataset_stages(None), None
+    stages = resolve_stages(entry_only)
     merged = {k: dict(v) for k, v in (catalog.params or {}).items()}
     for k, v in (overrides or {}).items():
         merged.setdefault(k, {}).update(v)
-    unknown = sorted(set(merged) - {s.name for s in resolve_stages(None)})
+    unknown = sorted(set(merged) - {s.name for s in resolve_stages(None)} - set(ds_table))
     if unknown:
         raise ValueError(f"params given for unknown stage(s) {', '.join(unknown)}")
     params = {s.name: build_params(s, merged.get(s.name, {}), catalog.gripper) for s in stages}
+    ds_params = {d.name: build_dataset_params(d, merged.get(d.name, {})) for d in ds}
     gripper = gripper_spec(catalog.gripper)
     meshes = {e.entry_id: e for e in sorted(catalog.meshes, key=lambda e: e.entry_id)}
     fingerprints = {eid: sha256_file(e.path) for eid, e in meshes.items()}
@@ -205,7 +219,7 @@ def make_plan(catalog: CatalogSpec, store: Store, *, seed: int, only: list[str] 
     return Plan(seed=seed, stages=stages, params=params, entries=entries, fingerprints=fingerprints,
                 units=units, missing=missing,
                 grasp_sources={s.name: s for s in catalog.grasp_sources}, quarantine=quarantine,
-                gripper=gripper)
+                gripper=gripper, dataset_stages=ds, dataset_params=ds_params)
 
 
 def _entry_fingerprint(e: Any, file_fp: str) -> dict[str, Any]:
@@ -225,4 +239,4 @@ def params_record(plan: Plan) -> dict[str, Any]:
     """Params as plain JSON (for the manifest)."""
     import json
 
-    return {k: json.loads(canonical_json(v)) for k, v in plan.params.items()}
+    return {k: json.loads(canonical_json(v)) for k, v in {**plan.params, **plan.dataset_params}.items()}

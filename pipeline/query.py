@@ -30,6 +30,8 @@ def connect_readonly(store: Store):
     con = duckdb.connect(":memory:")
     dirs = []
     for name, info in sorted(current["datasets"].items()):
+        if info["format"] not in ("parquet", "zarr"):
+            continue  # model artifacts are not tables
         path = store.root / info["path"]
         glob = path / ("index.parquet" if info["format"] == "zarr" else "*.parquet")
         con.execute(f"CREATE VIEW \"{name}\" AS SELECT * FROM read_parquet('{glob.as_posix()}')")

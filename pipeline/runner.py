@@ -28,6 +28,7 @@ import pyarrow as pa
 from graspforge import __version__, schemas
 
 from .catalog import read_catalog
+from .dataset_stages import dask_map, run_dataset_stages
 from .execute import run_batch
 from .hashing import digest
 from .plan import Plan, QuarantineRow, make_plan, params_record
@@ -343,6 +344,81 @@ def _stage_stats(plan: Plan, results: dict[str, list[dict]]) -> dict[str, Any]:
     return out
 
 
+class _LazyCluster:
+    """The Dask client, started on first use: a run with everything cached starts none, and a
+    run whose units are cached but whose dataset stages are not starts it only for those."""
+
+    def __init__(self, stack: contextlib.ExitStack, opts: RunOptions, echo, info: dict[str, Any]):
+        self.stack, self.opts, self.echo, self.info = stack, opts, echo, info
+        self.client = None
+        self.bars: dict[str, Any] = {}
+
+    def client_started(self) -> float:
+        """Start the cluster if needed; return the time it was ready (perf_counter)."""
+        if self.client is None:
+            self.client = self.stack.enter_context(
+                connect(self.opts.workers, self.opts.scheduler, self.opts.dashboard))
+            self.client.run(_warm_up)
+            info = self.client.scheduler_info()
+            self.info.clear()
+            self.info.update({"mode": "scheduler" if self.opts.scheduler else "LocalCluster",
+                              "scheduler": self.client.scheduler.address,
+                              "workers": len(info.get("workers", {})),
+                              "dashboard": self.client.dashboard_link})
+            if self.opts.progress:
+                self.echo(f"dask: {self.info['workers']} worker(s), dashboard {self.client.dashboard_link}")
+        return time.perf_counter()
+
+    def map_for(self, stage: str):
+        """A Dask-backed ``map`` for a dataset stage, with a progress bar of its tasks."""
+        self.client_started()
+        return dask_map(self.client, progress=self._progress if self.opts.progress else None,
+                        label=stage)
+
+    def _progress(self, label: str, done: int, total: int) -> None:
+        from tqdm import tqdm
+
+        bar = self.bars.get(label)
+        if bar is None or bar.total != total or bar.n > done:
+            if bar is not None:
+                bar.close()
+            bar = self.bars[label] = tqdm(total=total, desc=f"{label:<12}", unit="task",
+                                          leave=True, dynamic_ncols=True, mininterval=0.5,
+                                          file=sys.stderr)
+        bar.update(done - bar.n)
+
+    def close_bars(self) -> None:
+        for b in self.bars.values():
+            b.close()
+
+
+def _ok_markers(plan: Plan, store: Store, stage: str) -> list[dict]:
+    """The markers of a per-entry stage's usable units in this run."""
+    if stage not in {s.name for s in plan.stages}:
+        return []
+    eids = plan.entries_of(plan.stage(stage))
+    ms = _parallel(lambda e: store.unit_marker(stage, plan.units[(stage, e)].key), eids)
+    return [dict(m, entry_id=e) for e, m in zip(eids, ms) if m is not None and m["status"] == "ok"]
+
+
+def _latency_notes(plan: Plan, store: Store, ds_stats: dict[str, dict]) -> dict[str, Any]:
+    """Measured latencies for the report: per scene, descriptor time (the descriptors unit's own
+    seconds) plus the final forest's scoring time; per grasp, PFC prediction vs labelling."""
+    out: dict[str, Any] = {}
+    forest = ds_stats.get("forest", {}).get("info", {})
+    per_scene = forest.get("forest_seconds_per_scene")
+    if per_scene:
+        feat = {m["entry_id"]: m.get("seconds", 0.0) for m in _ok_markers(plan, store, "descriptors")}
+        out["latency"] = {"scene_seconds": {f: {"features_s": float(feat.get(f, float("nan"))),
+                                                "forest_s": float(s)}
+                                            for f, s in sorted(per_scene.items())}}
+    pfc = ds_stats.get("pfc_forest", {}).get("info", {})
+    if "predict_ms_per_grasp" in pfc:
+        out["pfc_timing"] = {k: pfc[k] for k in ("predict_ms_per_grasp", "label_ms_per_grasp",
+                                                   "n_trees") if k in pfc}
+    return out
+
+
 def run_pipeline(catalog_path: str | Path, store_root: str | Path, opts: RunOptions | None = None,
                  echo=print) -> RunResult:
     """Run the DAG on a catalog into a store; see :mod:`graspforge.pipeline.runner`."""
@@ -358,27 +434,28 @@ def run_pipeline(catalog_path: str | Path, store_root: str | Path, opts: RunOpti
         plan_seconds = time.perf_counter() - t0
         results: dict[str, list[dict]] = {s.name: [] for s in plan.stages}
         cluster_info: dict[str, Any] = {"mode": "none (everything cached)"}
-        t_exec = time.perf_counter()
         compute_seconds = 0.0
-        if plan.missing:
-            with connect(opts.workers, opts.scheduler, opts.dashboard) as client:
-                client.run(_warm_up)
-                t_up = time.perf_counter()
-                info = client.scheduler_info()
-                cluster_info = {"mode": "scheduler" if opts.scheduler else "LocalCluster",
-                                "scheduler": client.scheduler.address,
-                                "workers": len(info.get("workers", {})),
-                                "dashboard": client.dashboard_link}
-                if opts.progress:
-                    echo(f"dask: {cluster_info['workers']} worker(s), dashboard {client.dashboard_link}")
-                results = _execute(plan, store, client, opts)
+        with contextlib.ExitStack() as stack:
+            cluster = _LazyCluster(stack, opts, echo, cluster_info)
+            t_exec = time.perf_counter()
+            if plan.missing:
+                t_up = cluster.client_started()
+                results = _execute(plan, store, cluster.client, opts)
                 compute_seconds = time.perf_counter() - t_up
+            exec_seconds = time.perf_counter() - t_exec
+            t_commit = time.perf_counter()
+            datasets, quarantine, no_grasps = _commit_datasets(plan, store)
+            commit_seconds = time.perf_counter() - t_commit
+            t_ds = time.perf_counter()
+            ds_outputs, ds_stats = run_dataset_stages(
+                plan.dataset_stages, plan.dataset_params, opts.seed, store, datasets,
+                cluster.map_for, lambda st: _ok_markers(plan, store, st), echo=echo)
+            cluster.close_bars()
+            datasets.update(ds_outputs)
+            dataset_seconds = time.perf_counter() - t_ds
+            if cluster.client is not None:
                 # peak resident memory of each worker process over its lifetime (MiB)
-                cluster_info["peak_rss_mib"] = sorted(client.run(_peak_rss_mib).values())
-        exec_seconds = time.perf_counter() - t_exec
-        t_commit = time.perf_counter()
-        datasets, quarantine, no_grasps = _commit_datasets(plan, store)
-        commit_seconds = time.perf_counter() - t_commit
+                cluster_info["peak_rss_mib"] = sorted(cluster.client.run(_peak_rss_mib).values())
         run_id = _run_id()
         previous = store.current()
         merged = dict(previous.get("datasets", {}))
@@ -390,7 +467,7 @@ def run_pipeline(catalog_path: str | Path, store_root: str | Path, opts: RunOpti
             "argv": sys.argv, "catalog": str(catalog.path), "catalog_root": str(catalog.root),
             "store": str(store.root), "seed": opts.seed, "only": opts.only,
             "params": params_record(plan), "versions": package_versions(),
-            "stages": _stage_stats(plan, results),
+            "stages": {**_stage_stats(plan, results), **ds_stats},
             "inputs": {eid: {"path": e.rel_path, "source": e.source, "sha256": plan.fingerprints[eid]}
                        for eid, e in plan.entries.items()},
             "grasp_sources": {n: s.rel_path for n, s in plan.grasp_sources.items()},
@@ -398,8 +475,10 @@ def run_pipeline(catalog_path: str | Path, store_root: str | Path, opts: RunOpti
             "objects_without_grasps": no_grasps,
             "timings": {"plan_s": plan_seconds, "execute_s": exec_seconds,
                         "compute_s": compute_seconds,  # from cluster up to the last task
-                        "commit_s": commit_seconds, "total_s": time.perf_counter() - t_start},
+                        "commit_s": commit_seconds, "dataset_stages_s": dataset_seconds,
+                        "total_s": time.perf_counter() - t_start},
             "committed": changed,
+            **_latency_notes(plan, store, ds_stats),
         }
         refuse = opts.strict and bool(quarantine)
         manifest["committed"] = changed and not refuse

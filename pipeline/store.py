@@ -196,6 +196,10 @@ class Store:
         path = self.root / info["path"]
         if info["format"] == "parquet":
             return pq.read_table(path, filters=filters, columns=columns)
+        if info["format"] == "forest":  # a model artifact: npz + JSON, checksums verified
+            from graspforge.stages.forest import load_forest
+
+            return load_forest(path)
         import zarr
 
         return {"index": pq.read_table(path / "index.parquet", filters=filters),

@@ -1,0 +1,353 @@
+"""Dataset stages: read whole committed datasets, fan their own work out, write small results.
+
+Per-entry stages map one function over catalog entries; a dataset stage (``pfc_forest``,
+``forest``, ``evaluation``) reads whole datasets of the run and splits its independent work
+(folds × chunks of trees, baselines) into Dask tasks through a ``map`` it is handed, each task
+returning a small result (fitted tree arrays, a score vector), never a pickled estimator.
+
+Caching follows the per-entry rule one level up: a dataset stage's key is the sha256 of
+``{stage, version, params, seed, schema versions, input dataset versions}`` (the input
+versions are themselves named by their units' keys), its outputs are committed as versions
+named by that key, and its marker (``cache/<stage>/<key>.json``, written last) records the
+outputs and the run notes (timings). A rerun with the same inputs finds the marker and does no
+work; a changed mesh changes the input versions and so the key.
+
+A stage whose inputs are absent (a mesh-only catalog has no scenes) or that cannot work on
+them (one scene, one class) is skipped with its reason in the manifest; it never fails the run.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+import pyarrow as pa
+
+from graspforge import schemas
+from graspforge.stages.errors import BadInput
+
+from .hashing import canonical_json, digest
+from .seeds import unit_seed_sequence
+from .store import Store
+
+__all__ = ["DatasetStage", "DatasetContext", "DatasetOutput", "dataset_stages",
+           "resolve_dataset_stages", "run_dataset_stages", "dask_map", "FOREST_MODEL"]
+
+#: the run's fitted scene forest (npz + JSON, see stages.forest.save_forest)
+FOREST_MODEL = "forest_model"
+
+
+@dataclass
+class DatasetOutput:
+    """Tables to commit (dataset name → table), artifact writers (name → ``fn(folder)``) and
+    notes for the manifest (not part of any dataset: timings live here)."""
+
+    tables: dict[str, pa.Table] = field(default_factory=dict)
+    artifacts: dict[str, Callable[[Any], None]] = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class DatasetContext:
+    """What a dataset stage's adapter gets: params, its seed, readers and a ``map``."""
+
+    params: Any
+    seed: int
+    read: Callable[[str], Any]
+    has: Callable[[str], bool]
+    map: Callable
+    store: Store
+    unit_markers: Callable[[str], list[dict]]
+
+
+@dataclass(frozen=True)
+class DatasetStage:
+    """A dataset stage of the DAG.
+
+    Attributes
+    ----------
+    name : str
+    run : callable
+        Adapter ``(DatasetContext) -> DatasetOutput``.
+    inputs : tuple of str
+        Datasets it needs (all present and non-empty, else the stage is skipped).
+    optional : tuple of str
+        Datasets it uses when present (at least one of ``inputs + optional`` is needed).
+    outputs : tuple of str
+        Datasets (tables) and artifacts it commits.
+    params : type
+        Frozen dataclass of its parameters (catalog ``params.<name>``, ``--set <name>.k=v``).
+    version : int
+        Bumped by hand when its output changes for the same inputs.
+    needs : tuple of str
+        Per-entry stages ``--only <name>`` brings in.
+    """
+
+    name: str
+    run: Callable[[DatasetContext], DatasetOutput]
+    inputs: tuple[str, ...]
+    optional: tuple[str, ...]
+    outputs: tuple[str, ...]
+    params: type
+    version: int
+    needs: tuple[str, ...] = ()
+
+
+# --- adapters -------------------------------------------------------------------------------
+
+
+def _pfc_forest(ctx: DatasetContext) -> DatasetOutput:
+    from graspforge.stages.pfc_forest import pfc_forest
+
+    res = pfc_forest(ctx.read("patch_pairs"), params=ctx.params, seed=ctx.seed, map=ctx.map)
+    info = dict(res.info)
+    rob = ctx.unit_markers("robustness")
+    rows = sum(m.get("rows", 0) or 0 for m in rob)
+    if rows:  # labelling time per grasp: the robustness units' own seconds
+        info["label_ms_per_grasp"] = 1e3 * sum(m.get("seconds", 0.0) for m in rob) / rows
+    return DatasetOutput(tables={"pfc_predictions": res.predictions}, info=info)
+
+
+def _forest(ctx: DatasetContext) -> DatasetOutput:
+    from graspforge.stages.forest import predict_proba_fast, save_forest
+    from graspforge.stages.scene_forest import _filled, feature_matrix, scene_forest
+
+    descriptors = ctx.read("descriptors")
+    labels = ctx.read("candidate_labels")
+    replicas = None
+    if ctx.has("replicas"):
+        r = ctx.read("replicas")
+        replicas = {"candidate_id": r["index"].column("candidate_id").to_numpy(),
+                    "values": np.asarray(r["arrays"]["values"][:])}
+    res = scene_forest(descriptors, labels, replicas, params=ctx.params, seed=ctx.seed, map=ctx.map)
+    info = dict(res.info)
+    # classifier time per scene: the final forest scoring that scene's candidates (median of 3)
+    data = feature_matrix(descriptors, labels)
+    frames = data["frame_id"].astype(str)
+    per_scene = {}
+    for f in np.unique(frames):
+        x = _filled(data["X"][frames == f], res.medians)
+        ts = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            predict_proba_fast(res.forest.arrays, x)
+            ts.append(time.perf_counter() - t0)
+        per_scene[str(f)] = float(np.median(ts))
+    info["forest_seconds_per_scene"] = per_scene
+
+    def write_model(folder):
+        save_forest(folder, res.forest, feature_names=res.feature_names,
+                    selected_indices=np.arange(len(res.feature_names)), seed=ctx.seed)
+        np.save(folder / "medians.npy", np.asarray(res.medians, dtype=np.float32), allow_pickle=False)
+
+    return DatasetOutput(tables={"scene_predictions": res.predictions,
+                                 "replica_predictions": res.replica_predictions},
+                         artifacts={FOREST_MODEL: write_model}, info=info)
+
+
+def _evaluation(ctx: DatasetContext) -> DatasetOutput:
+    from graspforge.stages.evaluation import evaluate_pfc, evaluate_scene
+
+    metrics, comparisons, acceptance = [], [], []
+    if ctx.has("scene_predictions"):
+        rep = ctx.read("replica_predictions") if ctx.has("replica_predictions") else None
+        out = evaluate_scene(ctx.read("scene_predictions"), rep, params=ctx.params, seed=ctx.seed)
+        metrics.append(out["metrics"])
+        comparisons.append(out["comparisons"])
+        acceptance.append(out["acceptance"])
+    if ctx.has("pfc_predictions"):
+        out = evaluate_pfc(ctx.read("pfc_predictions"), params=ctx.params, seed=ctx.seed)
+        metrics.append(out["metrics"])
+        comparisons.append(out["comparisons"])
+
+    def cat(parts, spec):
+        return pa.concat_tables([p.cast(spec.schema) for p in parts]) if parts else spec.empty()
+
+    return DatasetOutput(tables={"metrics": cat(metrics, schemas.METRICS),
+                                 "comparisons": cat(comparisons, schemas.COMPARISONS),
+                                 "acceptance": cat(acceptance, schemas.ACCEPTANCE)})
+
+
+def _make() -> dict[str, DatasetStage]:
+    from graspforge.stages.evaluation import EvaluationParams
+    from graspforge.stages.pfc_forest import PfcForestParams
+    from graspforge.stages.scene_forest import SceneForestParams
+
+    table = [
+        DatasetStage("pfc_forest", _pfc_forest, ("patch_pairs",), (), ("pfc_predictions",),
+                     PfcForestParams, version=1, needs=("patch_pairs",)),
+        DatasetStage("forest", _forest, ("descriptors", "candidate_labels"), ("replicas",),
+                     ("scene_predictions", "replica_predictions", FOREST_MODEL), SceneForestParams,
+                     version=1, needs=("descriptors", "candidate_labels", "replicas")),
+        DatasetStage("evaluation", _evaluation, (),
+                     ("scene_predictions", "replica_predictions", "pfc_predictions"),
+                     ("metrics", "comparisons", "acceptance"), EvaluationParams, version=1,
+                     needs=("patch_pairs", "descriptors", "candidate_labels", "replicas")),
+    ]
+    return {s.name: s for s in table}
+
+
+_TABLE: dict[str, DatasetStage] | None = None
+
+
+def dataset_stages() -> dict[str, DatasetStage]:
+    """The dataset stages in topological order."""
+    global _TABLE
+    if _TABLE is None:
+        _TABLE = _make()
+    return _TABLE
+
+
+def resolve_dataset_stages(only: list[str] | None) -> list[DatasetStage]:
+    """All dataset stages, or those named in ``only`` and the dataset stages they read."""
+    table = dataset_stages()
+    if not only:
+        return list(table.values())
+    producer = {o: s.name for s in table.values() for o in s.outputs}
+    need, todo = set(), [s for s in only if s in table]
+    while todo:
+        s = todo.pop()
+        if s not in need:
+            need.add(s)
+            todo += [producer[i] for i in (*table[s].inputs, *table[s].optional) if i in producer]
+    return [s for s in table.values() if s.name in need]
+
+
+def build_dataset_params(stage: DatasetStage, overrides: dict[str, Any]):
+    names = {f.name for f in dataclasses.fields(stage.params)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise ValueError(f"params.{stage.name}: unknown parameter(s) {', '.join(unknown)}; "
+                         f"known: {', '.join(sorted(names))}")
+    try:
+        return stage.params(**overrides)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"params.{stage.name}: {exc}") from None
+
+
+# --- execution ------------------------------------------------------------------------------
+
+
+def dask_map(client, progress: Callable[[str, int, int], None] | None = None, label: str = ""):
+    """A ``map(fn, items, shared)`` that runs each item as one Dask task.
+
+    ``shared`` (large arrays every task reads) is scattered to every worker once; results come
+    back in item order, so the caller's result never depends on scheduling."""
+    from distributed import as_completed
+
+    def run(fn, items, shared):
+        items = list(items)
+        if not items:
+            return []
+        sh = {k: client.scatter(v, broadcast=True, hash=False) for k, v in shared.items()}
+        token = digest([label, fn.__name__, time.time_ns()])[:10]
+        futs = [client.submit(fn, sh, *it, key=f"{label}-{fn.__name__}-{i}-{token}", pure=False,
+                              retries=2) for i, it in enumerate(items)]
+        index = {f.key: i for i, f in enumerate(futs)}
+        out: list[Any] = [None] * len(futs)
+        done = 0
+        for f in as_completed(futs):
+            out[index[f.key]] = f.result()
+            done += 1
+            if progress:
+                progress(label, done, len(futs))
+        return out
+
+    return run
+
+
+def stage_key(stage: DatasetStage, params: Any, seed: int, inputs: dict[str, dict]) -> str:
+    return digest({
+        "stage": stage.name, "version": stage.version,
+        "params": json.loads(canonical_json(params)), "seed": seed,
+        "schema": [schemas.DATASETS[o].version if o in schemas.DATASETS else "artifact/1"
+                   for o in stage.outputs],
+        "inputs": {n: inputs[n]["version"] for n in sorted(inputs)},
+    })
+
+
+def run_dataset_stages(stages: list[DatasetStage], params: dict[str, Any], seed: int, store: Store,
+                       datasets: dict[str, dict], get_map: Callable[[str], Callable],
+                       unit_markers: Callable[[str], list[dict]], echo=print
+                       ) -> tuple[dict[str, dict], dict[str, dict]]:
+    """Run (or find cached) every dataset stage on the run's datasets.
+
+    Parameters
+    ----------
+    stages : list of DatasetStage
+        In topological order.
+    params : dict
+        Validated params per stage name.
+    datasets : dict
+        The run's dataset versions (name → store info); outputs are added as they are made.
+    get_map : callable
+        ``get_map(stage_name)`` → a ``map`` (starts the cluster on first use).
+    unit_markers : callable
+        ``unit_markers(stage)`` → the run's unit markers of a per-entry stage.
+
+    Returns
+    -------
+    outputs : dict
+        Dataset name → store info of every committed output.
+    stats : dict
+        Stage name → status ("computed", "cached", "skipped"), reason, key, seconds, notes.
+    """
+    available = dict(datasets)
+    outputs: dict[str, dict] = {}
+    stats: dict[str, dict] = {}
+    for st in stages:
+        present = {n: available[n] for n in (*st.inputs, *st.optional)
+                   if n in available and available[n].get("rows", 1) > 0}
+        missing = [n for n in st.inputs if n not in present]
+        if missing or not present:
+            stats[st.name] = {"status": "skipped", "version": st.version,
+                              "reason": f"no {', '.join(missing or st.optional)} in this run"}
+            continue
+        key = stage_key(st, params[st.name], seed, present)
+        version = key[:20]
+        marker = store.unit_marker(st.name, key)
+        if marker is not None and all((store.root / info["path"]).exists()
+                                      for info in marker.get("outputs", {}).values()):
+            outputs.update(marker["outputs"])
+            available.update(marker["outputs"])
+            stats[st.name] = {"status": marker["status"], "version": st.version, "key": key,
+                              "cached": True, "seconds": marker.get("seconds", 0.0),
+                              "info": marker.get("info", {}), "reason": marker.get("reason", "")}
+            continue
+        seed_st = int(unit_seed_sequence(seed, st.name, "dataset").generate_state(1, np.uint32)[0])
+        ctx = DatasetContext(
+            params=params[st.name], seed=seed_st,
+            read=lambda n, _p=present: store.read_dataset(n, _p[n]),
+            has=lambda n, _p=present: n in _p, map=get_map(st.name), store=store,
+            unit_markers=unit_markers)
+        t0 = time.perf_counter()
+        try:
+            out = st.run(ctx)
+        except BadInput as exc:  # cannot learn from this data: a reason, not a crash
+            m = {"status": "skipped", "reason": str(exc), "outputs": {}, "seconds": 0.0}
+            store.write_unit(st.name, key, m)
+            stats[st.name] = {"status": "skipped", "version": st.version, "key": key,
+                              "reason": str(exc)}
+            echo(f"{st.name}: skipped ({exc})")
+            continue
+        made: dict[str, dict] = {}
+        for name, table in out.tables.items():
+            spec = schemas.DATASETS[name]
+            made[name] = store.commit_table(name, spec.major, version, [table], spec.schema)
+            made[name]["schema_version"] = spec.version
+        for name, write in out.artifacts.items():
+            final = store._write_version(name, 1, version, write)
+            made[name] = {"path": str(final.relative_to(store.root)), "version": version,
+                          "format": "forest", "files": sorted(p.name for p in final.iterdir()),
+                          "rows": 0, "schema_version": "artifact/1"}
+        seconds = time.perf_counter() - t0
+        store.write_unit(st.name, key, {"status": "ok", "outputs": made, "info": out.info,
+                                        "seconds": seconds})
+        outputs.update(made)
+        available.update(made)
+        stats[st.name] = {"status": "ok", "version": st.version, "key": key, "cached": False,
+                          "seconds": seconds, "info": out.info}
+    return outputs, stats

@@ -1,0 +1,819 @@
+"""``graspforge report``: one self-contained HTML page per run, with figures.
+
+:func:`build_report` reads a run's manifest (``runs/<run_id>/manifest.json``) and the dataset
+versions that run wrote (its ``"outputs"``), and writes one HTML file that needs no network: the
+figures are matplotlib PNGs (Agg renderer, 100 dpi) embedded as ``data:`` URIs, the CSS is inline,
+there are no external scripts or fonts, and a Content-Security-Policy meta tag forbids any
+fetch, so an external reference would fail visibly instead of leaking a request.
+
+Sections (each only when the run has its data; otherwise the page says "not in this run"):
+
+1. Run summary: id, catalog, seed, package versions, per-stage units/cached/computed/quarantined
+   and median unit time, datasets written, quarantine.
+2. Scene classifier (``scene_predictions``, ``metrics`` path ``"scene"``, ``comparisons``,
+   ``acceptance``): metric table with 95 % cluster-bootstrap intervals, ROC and PR curves of all
+   models, reliability diagram (``forest_uncalibrated`` vs ``forest``, 10 equal-width bins as in
+   :func:`graspforge.stages.statistics.ece`), coverage and accepted precision against the
+   acceptance threshold with the acceptance table's Wilson intervals, paired comparisons.
+3. Latency per scene: ECDF of ``features_s + forest_s`` from ``manifest["latency"]["scene_seconds"]``
+   with p50/p90/p99.
+4. Robustness per perturbation condition: ``metrics`` rows of the calibrated forest
+   (``params.evaluation.replica_model``, default ``"forest"``) with ``condition != "clean"``, from
+   path ``"scene_replicas"`` (what stages/evaluation.py writes) or else path ``"scene"``; the clean
+   row is shown beside them as the reference.
+5. Patch-pair regression (``pfc_predictions``, ``metrics`` path ``"pfc"``): MAE and weighted AUC
+   per model next to the figures of papers/003, residuals of the forest, prediction timing.
+
+Documented choices
+------------------
+- The coverage curve is recomputed from the out-of-fold ``scene_predictions``. A row is accepted
+  when ``score >= τ``; when the run's ``acceptance`` table counts agree better with the gated rule
+  of METHODS D (also ``clearance_m >= τ_c`` and ``reach_margin_m >= τ_r``, with τ_c, τ_r from the
+  run's params, defaults 8 mm and 0) the gate is applied too. The caption says which.
+- Large runs: scatter plots show at most 20 000 deterministic random rows, and curves at most
+  2 000 points; histograms, ECDFs and tables use every row.
+- A section whose data cannot be read shows the error in place (class ``section-error``) rather
+  than failing the whole report.
+"""
+from __future__ import annotations
+
+import base64
+import datetime as _dt
+import html
+import io
+import json
+import math
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .store import Store, atomic_write_bytes
+
+__all__ = ["build_report", "ReportError", "PAPER_PFC"]
+
+# papers/003 (Dex-Net 1.0) figures of the patch-pair regression, for context (METHODS A5)
+PAPER_PFC = {
+    "median": {"mae": 0.316, "weighted_auc": 0.501},
+    "antipodality_line": {"mae": 0.273, "weighted_auc": 0.704},
+    "forest": {"mae": 0.22, "weighted_auc": 0.753},
+}
+PAPER_PREDICT_MS = 0.21
+
+_SCENE_METRICS = ("accuracy", "precision", "recall", "f1", "roc_auc", "ece_width", "ece_freq", "brier")
+_ROBUST_METRICS = ("accuracy", "f1", "roc_auc")
+_PFC_METRICS = ("mae", "weighted_auc")
+_METRIC_LABEL = {"accuracy": "accuracy", "precision": "precision", "recall": "recall", "f1": "F1",
+                 "roc_auc": "ROC-AUC", "ece_width": "ECE (equal width)", "ece_freq": "ECE (equal freq.)",
+                 "brier": "Brier", "mae": "MAE", "weighted_auc": "weighted AUC"}
+_MODEL_ORDER = ("forest", "forest_uncalibrated", "sklearn_rf", "xgboost", "logistic", "svm_rbf",
+                "median", "antipodality_line")
+_THRESHOLDS = (0.60, 0.72, 0.82)
+_STAGE_ORDER = ("objects", "grasps", "robustness", "patches", "patch_pairs", "pfc_forest", "poses", "frames",
+                "candidates", "descriptors", "replicas", "candidate_labels", "screening", "forest",
+                "evaluation")
+_MAX_SCATTER = 20_000
+_MAX_CURVE = 2_000
+_DPI = 100
+
+_CSP = ("default-src 'none'; img-src data:; style-src 'unsafe-inline'; script-src 'unsafe-inline'; "
+        "base-uri 'none'; form-action 'none'")
+
+_CSS = """
+body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,Helvetica,Arial,sans-serif;margin:0 auto;
+max-width:1100px;padding:1.2em 1.6em 3em;color:#1d1d1f;line-height:1.45;font-size:15px}
+h1{font-size:1.55em;margin-bottom:.2em}h2{font-size:1.25em;margin-top:2em;border-bottom:1px solid #ccc;
+padding-bottom:.2em}h3{font-size:1.05em;margin-top:1.4em}
+table{border-collapse:collapse;margin:.6em 0 1em;font-size:.86em}.scroll{overflow-x:auto;max-width:100%}
+table.kv th{font-weight:600;white-space:nowrap}
+th,td{border:1px solid #d6d6d6;padding:.25em .55em;text-align:left;vertical-align:top}
+th{background:#f2f2f4}td.num{text-align:right;font-variant-numeric:tabular-nums;white-space:nowrap}
+tr.sig td{background:#fff7e0}figure{margin:1em 1.2em 1em 0;display:inline-block;vertical-align:top;max-width:100%}
+figure img{max-width:100%;height:auto;border:1px solid #e4e4e4}figcaption{font-size:.85em;color:#555}
+.absent{color:#777;font-style:italic}.section-error{color:#a00000;font-weight:600}
+.note{font-size:.86em;color:#555}nav a{margin-right:1em}code{font-size:.92em}
+details{margin:.4em 0 1em}
+"""
+
+# Counts the figures the browser actually decoded (complete and with a width), so a headless
+# browser (tests/browser.py) can check that every embedded PNG rendered.
+_SCRIPT = """
+window.addEventListener("load", function () {
+  var imgs = document.images, ok = 0;
+  for (var i = 0; i < imgs.length; i++) {
+    if (imgs[i].complete && imgs[i].naturalWidth > 0) { ok++; }
+  }
+  document.body.dataset.figuresLoaded = String(ok);
+  document.body.dataset.figuresTotal = String(imgs.length);
+});
+"""
+
+
+class ReportError(ValueError):
+    """The report cannot be built (unknown run, no committed run, unreadable manifest)."""
+
+
+# --- small formatting helpers ---------------------------------------------------------------
+
+def _e(x: Any) -> str:
+    return html.escape(str(x), quote=True)
+
+
+def _isnum(x: Any) -> bool:
+    try:
+        return x is not None and math.isfinite(float(x))
+    except (TypeError, ValueError):
+        return False
+
+
+def _f(x: Any, nd: int = 3) -> str:
+    return f"{float(x):.{nd}f}" if _isnum(x) else "–"
+
+
+def _ci(value: Any, lo: Any, hi: Any, nd: int = 3) -> str:
+    """``"value [lo, hi]"``; the interval is left out when it is undefined."""
+    if not _isnum(value):
+        return "–"
+    if _isnum(lo) and _isnum(hi):
+        return f"{float(value):.{nd}f} [{float(lo):.{nd}f}, {float(hi):.{nd}f}]"
+    return f"{float(value):.{nd}f}"
+
+
+def _p(x: Any) -> str:
+    if not _isnum(x):
+        return "–"
+    x = float(x)
+    return f"{x:.2e}" if x < 1e-3 else f"{x:.3f}"
+
+
+def _table(header: list[str], rows: list[list[Any]], num_cols: set[int] | None = None,
+           row_class: list[str] | None = None) -> str:
+    """An HTML table; cells are escaped; ``num_cols`` are right-aligned."""
+    num_cols = num_cols or set()
+    out = ['<div class="scroll"><table><thead><tr>' + "".join(f"<th>{_e(h)}</th>" for h in header)
+           + "</tr></thead><tbody>"]
+    for i, r in enumerate(rows):
+        cls = f' class="{_e(row_class[i])}"' if row_class and row_class[i] else ""
+        out.append(f"<tr{cls}>" + "".join(
+            f'<td class="num">{_e(c)}</td>' if j in num_cols else f"<td>{_e(c)}</td>"
+            for j, c in enumerate(r)) + "</tr>")
+    out.append("</tbody></table></div>")
+    return "".join(out)
+
+
+def _kv_table(items: list[tuple[str, Any]]) -> str:
+    return ('<table class="kv"><tbody>' + "".join(f"<tr><th>{_e(k)}</th><td>{_e(v)}</td></tr>" for k, v in items)
+            + "</tbody></table>")
+
+
+def _absent(what: str) -> str:
+    return f'<p class="absent">{_e(what)}: not in this run.</p>'
+
+
+def _model_key(m: str) -> tuple[int, str]:
+    return (_MODEL_ORDER.index(m) if m in _MODEL_ORDER else len(_MODEL_ORDER), m)
+
+
+def _color(model: str) -> str:
+    palette = {"forest": "#1f77b4", "forest_uncalibrated": "#9ecae1", "sklearn_rf": "#2ca02c",
+               "xgboost": "#d62728", "logistic": "#9467bd", "svm_rbf": "#8c564b",
+               "median": "#7f7f7f", "antipodality_line": "#ff7f0e"}
+    if model in palette:
+        return palette[model]
+    extra = ("#e377c2", "#bcbd22", "#17becf", "#393b79", "#637939", "#8c6d31")
+    return extra[sum(map(ord, model)) % len(extra)]
+
+
+# --- figures --------------------------------------------------------------------------------
+
+def _new_figure(w: float, h: float):
+    """A matplotlib Figure on the Agg canvas, outside pyplot (no global backend state)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(w, h), dpi=_DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _img(fig, name: str, alt: str, caption: str) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=_DPI, metadata={"Software": None})
+    data = base64.b64encode(buf.getvalue()).decode("ascii")
+    width = int(round(fig.get_figwidth() * _DPI))
+    return (f'<figure style="width:{width}px"><img width="{width}" src="data:image/png;base64,{data}" '
+            f'alt="{_e(alt)}" data-figure="{_e(name)}">'
+            f"<figcaption>{caption}</figcaption></figure>")
+
+
+def _thin(x: np.ndarray, y: np.ndarray, n: int = _MAX_CURVE) -> tuple[np.ndarray, np.ndarray]:
+    """At most ``n`` points of a curve, keeping both ends."""
+    if x.size <= n:
+        return x, y
+    idx = np.unique(np.linspace(0, x.size - 1, n).round().astype(np.int64))
+    return x[idx], y[idx]
+
+
+def _subsample(n: int, k: int = _MAX_SCATTER) -> np.ndarray:
+    if n <= k:
+        return np.arange(n)
+    return np.sort(np.random.default_rng(0).choice(n, size=k, replace=False))
+
+
+# --- reading the run ------------------------------------------------------------------------
+
+class _Run:
+    """A run's manifest and lazily read output datasets (pandas frames)."""
+
+    def __init__(self, store: Store, run_id: str, manifest: dict[str, Any]):
+        self.store, self.run_id, self.manifest = store, run_id, manifest
+        self.outputs: dict[str, Any] = manifest.get("outputs") or {}
+        self._cache: dict[str, Any] = {}
+
+    def has(self, name: str) -> bool:
+        return name in self.outputs
+
+    def table(self, name: str):
+        """The dataset as a pandas DataFrame, or None when the run did not write it."""
+        if name not in self.outputs:
+            return None
+        if name not in self._cache:
+            info = self.outputs[name]
+            data = self.store.read_dataset(name, info)
+            if isinstance(data, dict):  # array datasets: the row index only
+                data = data["index"]
+            self._cache[name] = data.to_pandas()
+        return self._cache[name]
+
+    def metrics(self, path: str):
+        m = self.table("metrics")
+        if m is None or m.empty:
+            return None
+        m = m[m["path"] == path]
+        return None if m.empty else m
+
+    def param(self, default: Any, *where: tuple[str, str]) -> Any:
+        """The first ``params[stage][key]`` of ``where`` in the manifest, else ``default``."""
+        params = self.manifest.get("params") or {}
+        for stage, key in where:
+            if isinstance(params.get(stage), dict) and key in params[stage]:
+                return params[stage][key]
+        return default
+
+
+def _resolve_run(store: Store, run_id: str | None) -> str:
+    runs = store.runs()
+    listing = ", ".join(runs) if runs else "none"
+    if run_id is None:
+        run_id = store.current().get("committed_by")
+        if not run_id:
+            raise ReportError(f"no run has committed {store.root / 'current.json'}; pass a run id "
+                              f"(available runs: {listing})")
+    if run_id not in runs:
+        raise ReportError(f"unknown run {run_id!r} in the store {store.root}; available runs: {listing}")
+    return run_id
+
+
+def _section(anchor: str, title: str, body: Callable[[], str]) -> str:
+    try:
+        content = body()
+    except Exception as exc:  # one broken section never hides the rest of the report
+        content = (f'<p class="section-error">This section could not be rendered: '
+                   f"{_e(type(exc).__name__)}: {_e(exc)}</p>")
+    return f'<section id="{_e(anchor)}"><h2>{_e(title)}</h2>{content}</section>'
+
+
+# --- 1. run summary ---------------------------------------------------------------------------
+
+def _summary(run: _Run) -> str:
+    m = run.manifest
+    cur = run.store.current()
+    is_current = cur.get("committed_by") == run.run_id
+    committed = m.get("committed")
+    state = ("committed; current.json points to this run" if is_current else
+             "committed; a later run has committed since" if committed else
+             "not committed (nothing new, or --strict with quarantined entries)")
+    timings = m.get("timings") or {}
+    cluster = m.get("cluster") or {}
+    info = [
+        ("run id", run.run_id),
+        ("state", state),
+        ("started", m.get("started", "–")), ("finished", m.get("finished", "–")),
+        ("catalog", m.get("catalog", "–")), ("store", m.get("store", str(run.store.root))),
+        ("seed", m.get("seed", "–")),
+        ("only", " ".join(m["only"]) if m.get("only") else "all stages"),
+        ("wall time", f"{float(timings['total_s']):.1f} s" if _isnum(timings.get("total_s")) else "–"),
+        ("cluster", ", ".join(f"{k} {v}" for k, v in cluster.items() if k in ("mode", "workers")) or "–"),
+    ]
+    out = [_kv_table(info)]
+    versions = m.get("versions") or {}
+    if versions:
+        out.append("<h3>Package versions</h3>")
+        out.append(_table(["package", "version"], [[k, v] for k, v in versions.items()]))
+    stages = m.get("stages") or {}
+    out.append("<h3>Stages</h3>")
+    if stages:
+        order = {n: i for i, n in enumerate(_STAGE_ORDER)}
+        stages = dict(sorted(stages.items(), key=lambda kv: (order.get(kv[0], len(order)), kv[0])))
+        rows = [[name, s.get("version", "–"), s.get("units", "–"), s.get("cached", "–"),
+                 s.get("computed", "–"), s.get("quarantined", "–"),
+                 _f(s.get("unit_seconds_median"), 4)] for name, s in stages.items()]
+        out.append(_table(["stage", "version", "units", "cached", "computed", "quarantined",
+                           "median unit time (s)"], rows, num_cols={2, 3, 4, 5, 6}))
+    else:
+        out.append(_absent("stage statistics"))
+    if run.outputs:
+        out.append("<h3>Datasets written</h3>")
+        rows = [[name, i.get("version", "–"), i.get("format", "–"), i.get("rows", "–"), i.get("path", "–")]
+                for name, i in sorted(run.outputs.items())]
+        out.append(_table(["dataset", "version", "format", "rows", "path"], rows, num_cols={3}))
+    q = m.get("quarantine") or []
+    out.append(f"<h3>Quarantine</h3><p>{len(q)} quarantined entr{'y' if len(q) == 1 else 'ies'}.</p>")
+    if q:
+        rows = [[r.get("entry", "–"), r.get("stage", "–"), r.get("reason", "–")] for r in q[:25]]
+        out.append(_table(["entry", "stage", "reason"], rows))
+        if len(q) > 25:
+            out.append(f'<p class="note">… {len(q) - 25} more in the run\'s <code>quarantine</code> dataset.</p>')
+    return "".join(out)
+
+
+# --- 2. scene classifier ---------------------------------------------------------------------
+
+def _metric_table(met, models: list[str], metrics: tuple[str, ...], condition: str = "clean") -> str:
+    met = met[met["condition"] == condition]
+    present = [k for k in metrics if (met["metric"] == k).any()]
+    present += sorted(set(met["metric"]) - set(present))
+    rows = []
+    for model in models:
+        mm = met[met["model"] == model]
+        if mm.empty:
+            continue
+        row = [model]
+        for k in present:
+            r = mm[mm["metric"] == k]
+            row.append(_ci(*r.iloc[0][["value", "ci_low", "ci_high"]]) if len(r) else "–")
+        first = mm.iloc[0]
+        row.append(f"{int(first['n_rows'])} / {int(first['n_clusters'])} / {int(first['n_resamples'])}")
+        rows.append(row)
+    header = ["model"] + [_METRIC_LABEL.get(k, k) for k in present] + ["rows / clusters / resamples"]
+    return _table(header, rows, num_cols=set(range(1, len(header))))
+
+
+def _roc_pr(preds, models: list[str]) -> str:
+    from sklearn.metrics import auc, precision_recall_curve, roc_curve
+
+    fig_roc, fig_pr = _new_figure(5.2, 4.6), _new_figure(5.2, 4.6)
+    ax_r, ax_p = fig_roc.add_subplot(), fig_pr.add_subplot()
+    skipped = []
+    prevalence = None
+    for model in models:
+        d = _rows(preds, model)
+        y = d["label"].to_numpy(dtype=bool)
+        s = d["score"].to_numpy(dtype=np.float64)
+        if y.size == 0 or y.all() or not y.any():
+            skipped.append(model)
+            continue
+        fpr, tpr, _ = roc_curve(y, s)
+        prec, rec, _ = precision_recall_curve(y, s)
+        prevalence = float(y.mean())
+        fx, fy = _thin(fpr, tpr)
+        ax_r.plot(fx, fy, color=_color(model), lw=1.6, label=f"{model} (AUC {auc(fpr, tpr):.3f})")
+        rx, ry = _thin(rec[::-1], prec[::-1])
+        ax_p.step(rx, ry, where="post", color=_color(model), lw=1.6, label=model)
+    ax_r.plot([0, 1], [0, 1], ls="--", color="#999", lw=1, label="chance")
+    ax_r.set(xlabel="false positive rate", ylabel="true positive rate", xlim=(0, 1), ylim=(0, 1.01),
+             title="ROC, out-of-fold candidates")
+    if prevalence is not None:
+        ax_p.axhline(prevalence, ls="--", color="#999", lw=1, label=f"prevalence {prevalence:.2f}")
+    ax_p.set(xlabel="recall", ylabel="precision", xlim=(0, 1), ylim=(0, 1.01),
+             title="Precision–recall, out-of-fold candidates")
+    for ax in (ax_r, ax_p):
+        ax.grid(alpha=0.3)
+        if len(skipped) == len(models):
+            ax.text(0.5, 0.5, "no model has both classes", ha="center", va="center", color="#a00000")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8, loc="lower right" if ax is ax_r else "lower left")
+    note = f" Models with one class only are left out: {', '.join(skipped)}." if skipped else ""
+    return (_img(fig_roc, "roc", "ROC curves of the scene classifiers",
+                 "ROC curves of every model on its out-of-fold rows (sklearn.metrics.roc_curve)." + _e(note))
+            + _img(fig_pr, "pr", "Precision-recall curves of the scene classifiers",
+                   "Precision–recall curves (sklearn.metrics.precision_recall_curve); the dashed line "
+                   "is the share of feasible candidates." + _e(note)))
+
+
+def _reliability(preds, met, n_bins: int = 10) -> str:
+    models = [m for m in ("forest_uncalibrated", "forest") if (preds["model"] == m).any()]
+    if not models:
+        return _absent("reliability diagram (no forest or forest_uncalibrated predictions)")
+    fig = _new_figure(5.6, 5.4)
+    gs = fig.add_gridspec(2, 1, height_ratios=(3, 1))
+    ax, axh = fig.add_subplot(gs[0]), fig.add_subplot(gs[1])
+    edges = np.linspace(0.0, 1.0, n_bins + 1)
+    ax.plot([0, 1], [0, 1], ls="--", color="#999", lw=1, label="perfect calibration")
+    for model in models:
+        d = _rows(preds, model)
+        s = np.clip(d["score"].to_numpy(dtype=np.float64), 0.0, 1.0)
+        y = d["label"].to_numpy(dtype=np.float64)
+        b = np.minimum((s * n_bins).astype(np.int64), n_bins - 1)  # [k/B, (k+1)/B), last bin closed
+        cnt = np.bincount(b, minlength=n_bins)
+        conf = np.bincount(b, weights=s, minlength=n_bins)
+        acc = np.bincount(b, weights=y, minlength=n_bins)
+        keep = cnt > 0
+        label = "before calibration" if model == "forest_uncalibrated" else "after calibration"
+        if met is not None:
+            r = met[(met["model"] == model) & (met["metric"] == "ece_width") & (met["condition"] == "clean")]
+            if len(r):
+                label += f", ECE {_ci(*r.iloc[0][['value', 'ci_low', 'ci_high']])}"
+        ax.plot(conf[keep] / cnt[keep], acc[keep] / cnt[keep], marker="o", color=_color(model), lw=1.6,
+                label=f"{model} ({label})")
+        axh.hist(s, bins=edges, histtype="step", color=_color(model), lw=1.4, label=model)
+    ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="mean predicted probability (bin)",
+           ylabel="fraction feasible (bin)", title=f"Reliability, {n_bins} equal-width bins")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7.5, loc="upper left")
+    axh.set(xlim=(0, 1), xlabel="score", ylabel="candidates")
+    axh.grid(alpha=0.3)
+    return _img(fig, "reliability", "Reliability diagram of the forest before and after calibration",
+                "Reliability diagram: per equal-width score bin, the mean score against the observed "
+                "fraction of feasible candidates, before (<code>forest_uncalibrated</code>) and after "
+                "(<code>forest</code>) isotonic calibration; below, the score histograms.")
+
+
+def _rows(preds, model: str):
+    """Out-of-fold rows of one model with a score and a label."""
+    return preds[(preds["model"] == model) & preds["score"].notna() & preds["label"].notna()]
+
+
+def _accept_counts(s, gate, thresholds) -> np.ndarray:
+    return np.array([int(((s >= t) & gate).sum()) for t in thresholds])
+
+
+def _coverage(run: _Run, preds, acc_table, models: list[str]) -> str:
+    tau_c = float(run.param(0.008, ("evaluation", "tau_c_m"), ("forest", "tau_c_m")))
+    tau_r = float(run.param(0.0, ("evaluation", "tau_r_m"), ("forest", "tau_r")))
+    levels = tuple(run.param(_THRESHOLDS, ("evaluation", "acceptance_thresholds")))
+    per_model = {}
+    for model in models:
+        d = _rows(preds, model)
+        if d.empty:
+            continue
+        s = d["score"].to_numpy(dtype=np.float64)
+        y = d["label"].to_numpy(dtype=bool)
+        c = d["clearance_m"].to_numpy(dtype=np.float64, na_value=np.nan)
+        r = d["reach_margin_m"].to_numpy(dtype=np.float64, na_value=np.nan)
+        with np.errstate(invalid="ignore"):
+            gate = (c >= tau_c) & (r >= tau_r)
+        per_model[model] = (s, y, gate)
+    # which acceptance rule did the run's table use? compare its counts with both rules
+    use_gate, miss_plain, miss_gated = False, 0, 0
+    if acc_table is not None and not acc_table.empty:
+        for model, g in acc_table.groupby("model"):
+            if model not in per_model:
+                continue
+            s, y, gate = per_model[model]
+            th = g["threshold"].to_numpy(dtype=np.float64)
+            want = g["n_accepted"].to_numpy(dtype=np.int64)
+            miss_plain += int(np.abs(_accept_counts(s, np.ones_like(gate), th) - want).sum())
+            miss_gated += int(np.abs(_accept_counts(s, gate, th) - want).sum())
+        use_gate = miss_gated < miss_plain
+    taus = np.linspace(0.0, 1.0, 101)
+    cov_top = 0.0
+    fig = _new_figure(10.0, 4.4)
+    ax_c, ax_p = fig.subplots(1, 2)
+    for model, (s, y, gate) in per_model.items():
+        g = gate if use_gate else np.ones_like(gate)
+        # accepted counts at every τ at once: sort the scores of the rows the gate lets through
+        sg = np.sort(s[g])
+        sp = np.sort(s[g & y])
+        k = sg.size - np.searchsorted(sg, taus, side="left")
+        kt = sp.size - np.searchsorted(sp, taus, side="left")
+        cov = k / max(s.size, 1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            prec = np.where(k > 0, kt / np.maximum(k, 1), np.nan)
+        cov_top = max(cov_top, float(np.nanmax(cov)))
+        ax_c.plot(taus, cov, color=_color(model), lw=1.5, label=model)
+        ax_p.plot(taus, prec, color=_color(model), lw=1.5, label=model)
+    if acc_table is not None and not acc_table.empty:
+        groups = sorted(acc_table.groupby("model"), key=lambda kv: _model_key(kv[0]))
+        for i, (model, g) in enumerate(groups):
+            col = _color(model)
+            # dodge the models' points a little so that their intervals do not hide each other
+            t = g["threshold"].to_numpy(dtype=np.float64) + 0.008 * (i - (len(groups) - 1) / 2)
+            for ax, v, lo, hi in ((ax_c, "coverage", "coverage_low", "coverage_high"),
+                                  (ax_p, "accepted_precision", "precision_low", "precision_high")):
+                val = g[v].to_numpy(dtype=np.float64)
+                err = np.vstack([val - g[lo].to_numpy(dtype=np.float64), g[hi].to_numpy(dtype=np.float64) - val])
+                ok = np.isfinite(val)
+                if ax is ax_c and ok.any():
+                    cov_top = max(cov_top, float(np.nanmax(g[hi].to_numpy(dtype=np.float64)[ok])))
+                ax.errorbar(t[ok], val[ok], yerr=np.nan_to_num(err[:, ok]), fmt="o", ms=5, color=col,
+                            mec="black", mew=0.6, capsize=3, lw=1)
+    for ax, title, ylab in ((ax_c, "Coverage", "accepted / all candidates"),
+                            (ax_p, "Accepted precision", "feasible among accepted")):
+        for t in levels:
+            ax.axvline(float(t), color="#bbb", lw=0.8, ls=":")
+        ax.set(xlim=(0, 1), ylim=(0, 1.02), xlabel="acceptance threshold τ on the score", ylabel=ylab,
+               title=title)
+        ax.grid(alpha=0.3)
+    ax_c.set_ylim(0, min(1.02, max(0.05, 1.15 * cov_top)))  # coverage is often small: use the space
+    ax_c.legend(fontsize=8, loc="upper right")
+    rule = (f"score ≥ τ and clearance ≥ {tau_c * 1000:g} mm and reach margin ≥ {tau_r:g} m (METHODS D)"
+            if use_gate else "score ≥ τ")
+    cap = (f"Coverage and accepted precision against τ (lines: recomputed from the out-of-fold "
+           f"predictions, accepted = {_e(rule)}); points with Wilson 95 % intervals: the run's "
+           f"<code>acceptance</code> table at τ = {', '.join(f'{float(t):.2f}' for t in levels)}.")
+    if acc_table is not None and not acc_table.empty and min(miss_plain, miss_gated) > 0:
+        cap += (" The lines do not reproduce the table's counts exactly (it may use another subset or "
+                "gate); the table is authoritative.")
+    return _img(fig, "coverage", "Coverage and accepted precision against the acceptance threshold", cap)
+
+
+def _acceptance_table(acc) -> str:
+    acc = acc.sort_values(["model", "threshold"], key=lambda c: c.map(_model_key) if c.name == "model" else c)
+    rows = [[r.model, _f(r.threshold, 2), f"{int(r.n_accepted)} / {int(r.n)}",
+             _ci(r.coverage, r.coverage_low, r.coverage_high),
+             _ci(r.accepted_precision, r.precision_low, r.precision_high)] for r in acc.itertuples()]
+    return _table(["model", "τ", "accepted / all", "coverage [95 % Wilson]", "accepted precision [95 % Wilson]"],
+                  rows, num_cols={1, 2, 3, 4})
+
+
+def _comparisons_table(comp) -> str:
+    comp = comp.sort_values(["family", "p_holm"])
+    rows, cls = [], []
+    for r in comp.itertuples():
+        rows.append([r.family, r.model, r.reference, r.metric, _f(r.mean_difference, 4), _p(r.p_value),
+                     _p(r.p_holm), int(r.n_clusters), "exact" if r.exact else "Monte Carlo"])
+        cls.append("sig" if _isnum(r.p_holm) and r.p_holm < 0.05 else "")
+    return (_table(["family", "model", "reference", "metric", "mean difference (model − reference)",
+                    "p", "Holm p", "clusters", "test"], rows, num_cols={4, 5, 6, 7}, row_class=cls)
+            + '<p class="note">Paired two-sided sign-flip tests on per-cluster differences, Holm-corrected '
+              "within each family; highlighted rows have Holm p &lt; 0.05.</p>")
+
+
+def _scene(run: _Run) -> str:
+    preds = run.table("scene_predictions")
+    met = run.metrics("scene")
+    if preds is None and met is None:
+        return _absent("Scene classifier (no scene_predictions or scene metrics; a mesh-only run has none)")
+    out = []
+    models = sorted(set(preds["model"]) if preds is not None else set(met["model"]), key=_model_key)
+    out.append("<h3>Metrics (clean frames), 95 % cluster-bootstrap intervals</h3>")
+    if met is not None and (met["condition"] == "clean").any():
+        mmodels = sorted(set(met.loc[met["condition"] == "clean", "model"]), key=_model_key)
+        clean = met[met["condition"] == "clean"]
+        calib = ("ece_width", "ece_freq", "brier")
+        other = met[~met["metric"].isin(calib)]
+        out.append(_metric_table(other, mmodels, tuple(k for k in _SCENE_METRICS if k not in calib)))
+        if clean["metric"].isin(calib).any():
+            out.append(_metric_table(met[met["metric"].isin(calib)], mmodels, calib))
+        out.append('<p class="note">Each cell: value [2.5 %, 97.5 %] over cluster-bootstrap resamples '
+                   "(scenes as clusters). Label metrics binarise the score at 0.5.</p>")
+    else:
+        out.append(_absent("scene metrics"))
+    if preds is not None and not preds.empty:
+        out.append("<h3>ROC and precision–recall</h3>" + _roc_pr(preds, models))
+        out.append("<h3>Calibration</h3>" + _reliability(preds, met))
+    else:
+        out.append(_absent("scene predictions (ROC, PR, reliability)"))
+    acc = run.table("acceptance")
+    out.append("<h3>Acceptance: coverage and accepted precision</h3>")
+    if preds is not None and not preds.empty:
+        out.append(_coverage(run, preds, acc, models))
+    if acc is not None and not acc.empty:
+        out.append(_acceptance_table(acc))
+    elif preds is None:
+        out.append(_absent("acceptance table"))
+    comp = run.table("comparisons")
+    comp = None if comp is None else comp[comp["path"] == "scene"]
+    out.append("<h3>Paired comparisons</h3>")
+    out.append(_comparisons_table(comp) if comp is not None and not comp.empty else _absent("scene comparisons"))
+    return "".join(out)
+
+
+# --- 3. latency --------------------------------------------------------------------------------
+
+def _latency(run: _Run) -> str:
+    lat = (run.manifest.get("latency") or {}).get("scene_seconds") or {}
+    if not lat:
+        return _absent("Latency per scene (manifest latency.scene_seconds)")
+    feat = np.array([float(v.get("features_s", np.nan)) for v in lat.values()])
+    forest = np.array([float(v.get("forest_s", np.nan)) for v in lat.values()])
+    total = feat + forest
+    ok = np.isfinite(total)
+    total, feat, forest = total[ok] * 1e3, feat[ok] * 1e3, forest[ok] * 1e3
+    if total.size == 0:
+        return _absent("Latency per scene (no finite timings)")
+    qs = (50, 90, 99)
+    pct = {q: float(np.percentile(total, q)) for q in qs}
+    fig = _new_figure(6.4, 4.0)
+    ax = fig.add_subplot()
+    x = np.sort(total)
+    ax.step(x, np.arange(1, x.size + 1) / x.size, where="post", color="#1f77b4", lw=1.8,
+            label=f"{x.size} scenes")
+    for q, ls in zip(qs, ("-", "--", ":"), strict=True):
+        ax.axvline(pct[q], color="#d62728", ls=ls, lw=1.1, label=f"p{q} = {pct[q]:.1f} ms")
+    ax.set(xlabel="feature + forest time per scene (ms)", ylabel="fraction of scenes ≤ x",
+           ylim=(0, 1.02), title="Latency per scene (ECDF)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    rows = [[name] + [_f(np.percentile(v, q), 2) for q in qs] + [_f(v.mean(), 2)]
+            for name, v in (("features", feat), ("forest", forest), ("total", total))]
+    return (_img(fig, "latency_ecdf", "Empirical CDF of the per-scene latency",
+                 "ECDF of the per-scene latency (descriptor computation + forest scoring) with p50, p90, p99.")
+            + _table(["part (ms)", "p50", "p90", "p99", "mean"], rows, num_cols={1, 2, 3, 4}))
+
+
+# --- 4. robustness -------------------------------------------------------------------------------
+
+def _robustness(run: _Run) -> str:
+    model = str(run.param("forest", ("evaluation", "replica_model")))
+    # the evaluation stage writes replica metrics under path "scene_replicas" (its "clean" row is
+    # the clean frames of the replicated candidates); older runs kept them under "scene"
+    met = run.metrics("scene_replicas")
+    reference = "clean frames of the same candidates"
+    if met is None or not ((met["model"] == model) & (met["condition"] != "clean")).any():
+        met = run.metrics("scene")
+        reference = "all clean out-of-fold candidates"
+    met = None if met is None else met[met["model"] == model]
+    if met is None or not (met["condition"] != "clean").any():
+        return _absent(f"Robustness by perturbation condition (no {model} metrics with condition ≠ clean)")
+    conds = [c for c in ("clean", "lighting", "depth_dropout", "calibration", "all") if (met["condition"] == c).any()]
+    conds += sorted(set(met["condition"]) - set(conds))
+    metrics = [k for k in _ROBUST_METRICS if (met["metric"] == k).any()]
+    rep = run.table("replica_predictions")
+    rows = []
+    for c in conds:
+        mc = met[met["condition"] == c]
+        row = [c + (" (reference)" if c == "clean" else "")]
+        for k in metrics:
+            r = mc[mc["metric"] == k]
+            row.append(_ci(*r.iloc[0][["value", "ci_low", "ci_high"]]) if len(r) else "–")
+        row.append(int(mc["n_rows"].iloc[0]) if len(mc) else "–")
+        if rep is not None:
+            rc = rep[rep["condition"] == c]
+            n_rep = int(rc.loc[rc["replica"] >= 0, "replica"].nunique()) if len(rc) else 0
+            row.append(n_rep if n_rep else ("clean frame" if len(rc) else "–"))
+        rows.append(row)
+    header = ["condition"] + [_METRIC_LABEL[k] for k in metrics] + ["rows"]
+    if rep is not None:
+        header.append("replicas")
+    fig = _new_figure(max(5.5, 1.3 * len(conds) + 2.5), 4.0)
+    ax = fig.add_subplot()
+    width = 0.8 / max(len(metrics), 1)
+    xs = np.arange(len(conds))
+    colors = ("#1f77b4", "#ff7f0e", "#2ca02c")
+    for i, k in enumerate(metrics):
+        vals, lo, hi = [], [], []
+        for c in conds:
+            r = met[(met["condition"] == c) & (met["metric"] == k)]
+            v = float(r["value"].iloc[0]) if len(r) else np.nan
+            vals.append(v)
+            lo.append(v - float(r["ci_low"].iloc[0]) if len(r) and _isnum(r["ci_low"].iloc[0]) else 0.0)
+            hi.append(float(r["ci_high"].iloc[0]) - v if len(r) and _isnum(r["ci_high"].iloc[0]) else 0.0)
+        ax.bar(xs + (i - (len(metrics) - 1) / 2) * width, vals, width, yerr=[lo, hi], capsize=3,
+               color=colors[i % 3], label=_METRIC_LABEL[k], edgecolor="white")
+    ax.set_xticks(xs, conds)
+    ax.set(ylim=(0, 1.05), ylabel="value", title=f"{model} under perturbation (95 % intervals)")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=8, loc="lower right", ncols=len(metrics))
+    return (_table(header, rows, num_cols=set(range(1, len(header))))
+            + _img(fig, "robustness", "Forest metrics per perturbation condition with error bars",
+                   f"Accuracy, F1 and ROC-AUC of <code>{_e(model)}</code> (calibrated) on the perturbation "
+                   "replicas of the test candidates, per condition; error bars are the 95 % cluster-bootstrap "
+                   f"intervals; <code>clean</code> is the unperturbed reference ({_e(reference)})."))
+
+
+# --- 5. patch-pair regression --------------------------------------------------------------------
+
+def _pfc(run: _Run) -> str:
+    preds = run.table("pfc_predictions")
+    met = run.metrics("pfc")
+    timing = run.manifest.get("pfc_timing")
+    if preds is None and met is None and not timing:
+        return _absent("Patch-pair regression (no pfc_predictions or pfc metrics)")
+    out = ["<h3>MAE and weighted AUC, 95 % cluster-bootstrap intervals (objects as clusters)</h3>"]
+    if met is not None:
+        met = met[met["condition"] == "clean"] if (met["condition"] == "clean").any() else met
+        rows = []
+        for model in sorted(set(met["model"]), key=_model_key):
+            mm = met[met["model"] == model]
+            row = [model]
+            for k in _PFC_METRICS:
+                r = mm[mm["metric"] == k]
+                row.append(_ci(*r.iloc[0][["value", "ci_low", "ci_high"]]) if len(r) else "–")
+            paper = PAPER_PFC.get(model, {})
+            row += [("≈ " if model == "forest" else "") + _f(paper["mae"], 3) if "mae" in paper else "–",
+                    _f(paper.get("weighted_auc"), 3)]
+            first = mm.iloc[0]
+            row.append(f"{int(first['n_rows'])} / {int(first['n_clusters'])} / {int(first['n_resamples'])}")
+            rows.append(row)
+        out.append(_table(["model", "MAE", "weighted AUC", "paper MAE", "paper AUC",
+                           "rows / clusters / resamples"], rows, num_cols={1, 2, 3, 4, 5}))
+        out.append('<p class="note">Paper figures: papers/003 (Dex-Net 1.0), for context only — its data, '
+                   "split and labels differ. Weighted AUC treats a grasp as PFC positives and 1 − PFC "
+                   "negatives (METHODS A5).</p>")
+    else:
+        out.append(_absent("pfc metrics"))
+    fp = None if preds is None else preds[(preds["model"] == "forest") & preds["prediction"].notna()
+                                          & preds["pfc"].notna()]
+    out.append("<h3>Residuals of the forest</h3>")
+    if fp is not None and not fp.empty:
+        pfc = fp["pfc"].to_numpy(dtype=np.float64)
+        res = fp["prediction"].to_numpy(dtype=np.float64) - pfc
+        fig = _new_figure(10.0, 4.0)
+        ax_s, ax_h = fig.subplots(1, 2)
+        idx = _subsample(res.size)
+        ax_s.scatter(pfc[idx], res[idx], s=6, alpha=0.35, color="#1f77b4", edgecolors="none")
+        ax_s.axhline(0, color="black", lw=0.8)
+        # mean residual per PFC decile bin: the systematic part of the error
+        bins = np.linspace(0, 1, 11)
+        b = np.clip(np.digitize(pfc, bins) - 1, 0, 9)
+        cnt = np.bincount(b, minlength=10)
+        mean = np.bincount(b, weights=res, minlength=10) / np.maximum(cnt, 1)
+        ax_s.plot(((bins[:-1] + bins[1:]) / 2)[cnt > 0], mean[cnt > 0], color="#d62728", marker="o",
+                  lw=1.5, ms=4, label="mean per PFC bin")
+        ax_s.set(xlim=(0, 1), xlabel="PFC label (S/N)", ylabel="prediction − PFC",
+                 title=f"Residual against label ({res.size} grasps" + (
+                     f", {idx.size} shown)" if idx.size < res.size else ")"))
+        ax_s.grid(alpha=0.3)
+        ax_s.legend(fontsize=8)
+        ax_h.hist(res, bins=40, color="#1f77b4", alpha=0.85)
+        ax_h.axvline(0, color="black", lw=0.8)
+        ax_h.set(xlabel="prediction − PFC", ylabel="grasps",
+                 title=f"Residuals: mean {res.mean():+.3f}, MAE {np.abs(res).mean():.3f}")
+        ax_h.grid(alpha=0.3)
+        out.append(_img(fig, "pfc_residuals", "Residuals of the PFC forest against the label, and their histogram",
+                        "Out-of-fold residuals (prediction − PFC) of the patch-pair forest against the "
+                        "Monte-Carlo label, with the mean residual per label bin, and their histogram."))
+    else:
+        out.append(_absent("forest PFC predictions"))
+    out.append("<h3>Timing</h3>")
+    if timing:
+        pred_ms, label_ms = timing.get("predict_ms_per_grasp"), timing.get("label_ms_per_grasp")
+        ratio = (f"{float(label_ms) / float(pred_ms):.0f}×" if _isnum(pred_ms) and _isnum(label_ms)
+                 and float(pred_ms) > 0 else "–")
+        out.append(_table(["", "ms per grasp"], [["forest prediction", _f(pred_ms, 4)],
+                                                 ["Monte-Carlo label (robustness stage)", _f(label_ms, 3)],
+                                                 ["labelling / prediction", ratio],
+                                                 ["paper: single-grasp prediction", _f(PAPER_PREDICT_MS, 2)]],
+                          num_cols={1}))
+    else:
+        out.append(_absent("prediction timing (manifest pfc_timing)"))
+    comp = run.table("comparisons")
+    comp = None if comp is None else comp[comp["path"] == "pfc"]
+    if comp is not None and not comp.empty:
+        out.append("<h3>Paired comparisons</h3>" + _comparisons_table(comp))
+    return "".join(out)
+
+
+# --- the page -------------------------------------------------------------------------------------
+
+def _page(run: _Run) -> str:
+    sections = [("summary", "1. Run summary", lambda: _summary(run)),
+                ("scene", "2. Scene classifier", lambda: _scene(run)),
+                ("latency", "3. Latency per scene", lambda: _latency(run)),
+                ("robustness", "4. Robustness by perturbation condition", lambda: _robustness(run)),
+                ("pfc", "5. Patch-pair regression", lambda: _pfc(run))]
+    body = "".join(_section(a, t, f) for a, t, f in sections)
+    nav = "".join(f'<a href="#{a}">{_e(t)}</a>' for a, t, _ in sections)
+    made = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    return (
+        "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+        f'<meta http-equiv="Content-Security-Policy" content="{_CSP}">'
+        '<meta name="viewport" content="width=device-width, initial-scale=1">'
+        f"<title>graspforge report — {_e(run.run_id)}</title><style>{_CSS}</style></head>"
+        f'<body data-run-id="{_e(run.run_id)}">'
+        f"<h1>graspforge run report</h1><p class=\"note\">Run <code>{_e(run.run_id)}</code> · store "
+        f"<code>{_e(run.store.root)}</code> · generated {_e(made)}</p><nav>{nav}</nav>"
+        f"{body}<script>{_SCRIPT}</script></body></html>\n")
+
+
+def build_report(store_root: str | Path, run_id: str | None = None, out: str | Path | None = None) -> Path:
+    """Write the self-contained HTML report of one run and return its path.
+
+    Parameters
+    ----------
+    store_root : str or Path
+        The store folder.
+    run_id : str, optional
+        The run to report; default the run that committed ``current.json``.
+    out : str or Path, optional
+        Output file; default ``<store>/runs/<run_id>/report.html``. Written atomically.
+
+    Raises
+    ------
+    ReportError
+        Unknown run id (the message lists the available runs), no committed run when ``run_id``
+        is not given, or an unreadable manifest.
+    """
+    store = Store(store_root)
+    run_id = _resolve_run(store, run_id)
+    mpath = store.root / "runs" / run_id / "manifest.json"
+    try:
+        manifest = json.loads(mpath.read_text())
+    except (OSError, ValueError) as exc:
+        raise ReportError(f"cannot read the manifest {mpath}: {exc}") from None
+    page = _page(_Run(store, run_id, manifest))
+    path = Path(out).expanduser().resolve() if out is not None else store.root / "runs" / run_id / "report.html"
+    atomic_write_bytes(path, page.encode("utf-8"))
+    return path
