@@ -6,7 +6,8 @@ Prints figures and ratios; asserts nothing.
    max_depth, min_samples_leaf, max_features, n_jobs=1) on the same synthetic data.
    Default 100k rows × 300 features × 50 trees; ``--big``: 1M rows × 300 features.
 2. Prediction: a 300-tree, depth-18 forest; single-row and batch (1, 100, 10k rows) latency of
-   the fast predictor against scikit-learn's ``predict_proba`` over the *same* trees (a
+   the fast predictor, with the compiled kernel (``stages/_forest_kernel.c``) and with the
+   numpy traversal, against scikit-learn's ``predict_proba`` over the *same* trees (a
    ``RandomForestClassifier`` whose ``estimators_`` are the forest's trees), medians over
    repeats, pinned to CPU 0.
 
@@ -19,12 +20,14 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import resource
 import statistics
 import time
 
 import numpy as np
+from graspforge.stages import _kernel
 from graspforge.stages.forest import (
     ForestParams,
     fit_forest,
@@ -59,6 +62,16 @@ def median_time(fn, repeats: int, warm: int = 3) -> float:
         fn()
         ts.append(time.perf_counter() - t)
     return statistics.median(ts)
+
+
+class numpy_path:
+    """Within the block the fast predictors use the numpy traversal (the kernel is set aside)."""
+
+    def __enter__(self):
+        self.k, _kernel.KERNEL = _kernel.KERNEL, None
+
+    def __exit__(self, *exc):
+        _kernel.KERNEL = self.k
 
 
 def bench_fit(n: int, f: int, trees: int, depth: int, leaf: int):
@@ -109,40 +122,65 @@ def bench_predict(n_fit: int, f: int, trees: int, depth: int, leaf: int, n_jobs:
     Xq, _, _ = make_data(10_000, f, 4)
     # Correctness on these inputs (the tests check this too).
     ref = predict_proba_reference(forest, Xq[:2000])
-    err = np.abs(predict_proba_fast(a, Xq[:2000]) - ref).max()
-    t = time.perf_counter()
-    predict_one_fast(a, Xq[0])  # builds the single-row tables once (not in the latency)
-    t_build = time.perf_counter() - t
-    err1 = max(abs(predict_one_fast(a, Xq[i]) - ref[i]) for i in range(200))
-    print(f"max |fast - reference|: batch {err:.1e}, one {err1:.1e}; "
-          f"single-row tables built in {t_build:.2f} s")
+    k = _kernel.KERNEL
+    print(f"kernel: {k.path if k else 'NOT LOADED (' + str(_kernel.LOAD_ERROR) + ')'}")
+    paths = ["kernel", "numpy"] if k else ["numpy"]
+    one_res = {}
+    for path in paths:
+        with numpy_path() if path == "numpy" else contextlib.nullcontext():
+            t = time.perf_counter()
+            predict_one_fast(a, Xq[0])  # builds the path's tables once (not in the latency)
+            t_build = time.perf_counter() - t
+            err = np.abs(predict_proba_fast(a, Xq[:2000]) - ref).max()
+            one_res[path] = np.array([predict_one_fast(a, Xq[i]) for i in range(200)])
+            err1 = np.abs(one_res[path] - ref[:200]).max()
+        print(f"{path:>6}: max |fast - reference|: batch {err:.1e}, one {err1:.1e}; "
+              f"tables built in {t_build:.2f} s")
+    if k:
+        print(f"kernel == numpy path bit for bit (200 single rows): "
+              f"{np.array_equal(one_res['kernel'], one_res['numpy'])}")
     try:
         os.sched_setaffinity(0, {0})
         print("pinned to CPU 0")
     except (AttributeError, OSError) as e:
         print(f"could not pin to one CPU: {e}")
     x1 = Xq[:1]
-    rows = []
-    reps_one = 2000
     idx = iter(range(10**9))
 
     def one():
         predict_one_fast(a, Xq[next(idx) % 10_000])
 
-    t_one = median_time(one, reps_one)
+    def batch_of_one():   # a new row each call, like one(): a fixed row would stay in cache
+        i = next(idx) % 10_000
+        predict_proba_fast(a, Xq[i:i + 1])
+
+    def timed(fn, reps, warm=3):
+        """{path: median seconds} of fn under the kernel and the numpy traversal."""
+        out = {}
+        for path in paths:
+            with numpy_path() if path == "numpy" else contextlib.nullcontext():
+                out[path] = median_time(fn, reps, warm)
+        return out
+
     t_sk1 = median_time(lambda: rf.predict_proba(x1), 300)
-    t_b1 = median_time(lambda: predict_proba_fast(a, x1), 500)
-    rows.append(("1 (predict_one_fast)", t_one, t_sk1))
-    rows.append(("1 (predict_proba_fast)", t_b1, t_sk1))
+    rows = [("1 (predict_one_fast)", timed(one, 2000), t_sk1),
+            ("1 (predict_proba_fast)", timed(batch_of_one, 500), t_sk1)]
     for nb, reps in ((100, 100), (10_000, 5)):
         xb = Xq[:nb]
-        rows.append((str(nb), median_time(lambda xb=xb: predict_proba_fast(a, xb), reps, warm=1),
+        rows.append((str(nb), timed(lambda xb=xb: predict_proba_fast(a, xb), reps, warm=1),
                      median_time(lambda xb=xb: rf.predict_proba(xb), reps, warm=1)))
-    print(f"{'rows':>24} {'fast ms':>10} {'sklearn ms':>11} {'speed-up':>9} {'fast µs/row':>12}")
+    kcol = "kernel" if k else "numpy"
+    print(f"{'rows':>24} {'kernel ms':>10} {'numpy ms':>10} {'sklearn ms':>11} "
+          f"{'numpy/kern':>10} {'sk/kernel':>10} {'kernel µs/row':>14}")
     for name, tf, ts in rows:
         nr = int(name.split()[0])
-        print(f"{name:>24} {tf * 1e3:10.3f} {ts * 1e3:11.3f} {ts / tf:8.1f}× {tf / nr * 1e6:12.2f}")
-    print(f"single-row target 0.05 ms (paper 0.21 ms): measured {t_one * 1e3:.3f} ms")
+        tk, tn = tf.get("kernel", float("nan")), tf["numpy"]
+        print(f"{name:>24} {tk * 1e3:10.4f} {tn * 1e3:10.4f} {ts * 1e3:11.3f} {tn / tk:9.1f}× "
+              f"{ts / tf[kcol]:9.1f}× {tf[kcol] / nr * 1e6:14.2f}")
+    t1 = rows[0][1]
+    print(f"single-row target 0.05 ms (paper 0.21 ms): measured kernel "
+          f"{t1.get('kernel', float('nan')) * 1e3:.4f} ms, numpy path {t1['numpy'] * 1e3:.4f} ms, "
+          f"sklearn {rows[0][2] * 1e3:.3f} ms")
 
 
 def main():

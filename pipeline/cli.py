@@ -87,10 +87,10 @@ def _summary(store_root: str, result) -> str:
         lines.append("               (wider than the gripper opening everywhere"
                      + (", or thin walls: try --set grasps.contact_rule=outermost)" if rule == "first_exit" else ")"))
     lines += _model_lines(store, cur, result.manifest)
-    computed = {k: v["computed"] for k, v in result.manifest["stages"].items() if "computed" in v}
+    computed = {k: v["computed"] for k, v in result.manifest["stages"].items()}
     lines.append("  computed     " + ", ".join(f"{k} {v}" for k, v in computed.items()))
     done = {k: v["status"] + (" (cached)" if v.get("cached") else "")
-            for k, v in result.manifest["stages"].items() if "computed" not in v}
+            for k, v in result.manifest.get("dataset_stages", {}).items()}
     if done:
         lines.append("  models       " + ", ".join(f"{k} {v}" for k, v in done.items()))
     lines.append(f"  wall time    {result.manifest['timings']['total_s']:.1f} s")
@@ -114,7 +114,7 @@ def _model_lines(store, cur: dict, manifest: dict) -> list[str]:
                 lines.append(f"  {r['path']:<5} {r['model']:<7} {r['metric']:<12} {r['value']:.3f} "
                              f"[{r['ci_low']:.3f}, {r['ci_high']:.3f}]  ({r['n_clusters']} "
                              f"{'scenes' if r['path'] == 'scene' else 'objects'})")
-    for name, st in manifest["stages"].items():
+    for name, st in manifest.get("dataset_stages", {}).items():
         if st.get("status") == "skipped":
             lines.append(f"  {name:<12} skipped: {st.get('reason', '')}")
     return lines

@@ -322,6 +322,13 @@ def _summary(run: _Run) -> str:
                            "median unit time (s)"], rows, num_cols={2, 3, 4, 5, 6}))
     else:
         out.append(_absent("stage statistics"))
+    ds = m.get("dataset_stages") or {}
+    if ds:
+        out.append("<h3>Dataset stages</h3>")
+        rows = [[name, s.get("version", "–"),
+                 s.get("status", "–") + (" (cached)" if s.get("cached") else ""),
+                 _f(s.get("seconds"), 2), s.get("reason", "") or ""] for name, s in ds.items()]
+        out.append(_table(["stage", "version", "status", "seconds", "reason"], rows, num_cols={3}))
     if run.outputs:
         out.append("<h3>Datasets written</h3>")
         rows = [[name, i.get("version", "–"), i.get("format", "–"), i.get("rows", "–"), i.get("path", "–")]

@@ -467,7 +467,7 @@ def run_pipeline(catalog_path: str | Path, store_root: str | Path, opts: RunOpti
             "argv": sys.argv, "catalog": str(catalog.path), "catalog_root": str(catalog.root),
             "store": str(store.root), "seed": opts.seed, "only": opts.only,
             "params": params_record(plan), "versions": package_versions(),
-            "stages": {**_stage_stats(plan, results), **ds_stats},
+            "stages": _stage_stats(plan, results), "dataset_stages": ds_stats,
             "inputs": {eid: {"path": e.rel_path, "source": e.source, "sha256": plan.fingerprints[eid]}
                        for eid, e in plan.entries.items()},
             "grasp_sources": {n: s.rel_path for n, s in plan.grasp_sources.items()},

@@ -10,6 +10,12 @@ probability with the normalised tree weight baked in, so ``p_RF(x) = Σ_t value[
 Comparisons follow scikit-learn exactly: inputs are cast to float32 and a row goes left iff
 ``x32 <= threshold`` (float64). For a float32 ``x`` that is the same as ``x32 <= t32`` with
 ``t32`` the largest float32 not above the threshold, so the hot loops compare in float32.
+
+:func:`traverse_one` and :func:`traverse_batch` run the compiled kernel of
+``_forest_kernel.c`` (loaded by ``_kernel.py``) when it is built and not disabled with
+``GRASPFORGE_NO_KERNEL=1``, else their numpy implementations :func:`traverse_one_numpy` and
+:func:`traverse_batch_numpy` (the reference the kernel is tested against); both give
+bit-identical results.
 """
 from __future__ import annotations
 
@@ -26,7 +32,9 @@ __all__ = [
     "read_npz",
     "sha256_file",
     "traverse_batch",
+    "traverse_batch_numpy",
     "traverse_one",
+    "traverse_one_numpy",
     "write_npz",
 ]
 
@@ -159,6 +167,16 @@ def _tree_groups(arrays: ForestArrays) -> list[tuple[int, int]]:
 
 
 def traverse_batch(arrays: ForestArrays, x32: np.ndarray) -> np.ndarray:
+    """``p_RF`` of every row ``(N, F)`` float32: the compiled kernel, else the numpy path."""
+    k = _kernel.KERNEL
+    if k is not None:
+        out = k.batch(arrays, x32)
+        if out is not None:
+            return out
+    return traverse_batch_numpy(arrays, x32)
+
+
+def traverse_batch_numpy(arrays: ForestArrays, x32: np.ndarray) -> np.ndarray:
     """``p_RF`` of every row: level-synchronous over (rows × trees) at once.
 
     Trees are taken in consecutive groups of about ``_NODES_PER_GROUP`` nodes, so the node
@@ -298,6 +316,16 @@ def _build_blocks(arrays: ForestArrays, k: int):
 
 
 def traverse_one(arrays: ForestArrays, x32: np.ndarray) -> float:
+    """``p_RF`` of one float32 row ``(F,)``: the compiled kernel, else the numpy path."""
+    k = _kernel.KERNEL
+    if k is not None:
+        r = k.one(arrays, x32)
+        if r is not None:
+            return r
+    return traverse_one_numpy(arrays, x32)
+
+
+def traverse_one_numpy(arrays: ForestArrays, x32: np.ndarray) -> float:
     """``p_RF`` of one float32 row ``(F,)``: ``BLOCK_LEVELS`` levels of all trees per step.
 
     The first step reads the root blocks' tests from contiguous precomputed copies; the exit
@@ -357,3 +385,7 @@ def sha256_file(path) -> str:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+# Last: _kernel reads this module's helpers (floor_float32, _tree_groups, BLOCK_LEVELS).
+from . import _kernel

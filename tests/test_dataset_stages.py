@@ -60,7 +60,7 @@ def _read(store_root, name):
 
 def test_model_datasets_are_committed(run2):
     cat, store_root, result = run2
-    stages = result.manifest["stages"]
+    stages = result.manifest["dataset_stages"]
     for name in ("pfc_forest", "forest", "evaluation"):
         assert stages[name]["status"] == "ok", stages[name]
     labels = _read(store_root, "candidate_labels")
@@ -163,7 +163,7 @@ def test_rerun_is_cached_and_writes_nothing(run2):
     before = dataset_files(store_root)
     again = run_pipeline(cat, store_root, RunOptions(workers=1, progress=False))
     for name in ("pfc_forest", "forest", "evaluation"):
-        assert again.manifest["stages"][name].get("cached") is True
+        assert again.manifest["dataset_stages"][name].get("cached") is True
     assert again.manifest["cluster"]["mode"].startswith("none")
     assert dataset_files(store_root) == before
 
@@ -187,7 +187,7 @@ def test_stages_without_enough_data_are_skipped_with_a_reason(tmp_path, cluster1
         "sources": {"ycb": {"kind": "meshes", "glob": "m/*/model.obj", "units": "m", "id": "{parent}"}},
         "params": {"grasps": {"n_grasps": 20}}}))
     res = run_pipeline(cat, tmp_path / "store", RunOptions(scheduler=cluster1, progress=False))
-    st = res.manifest["stages"]
+    st = res.manifest["dataset_stages"]
     assert st["pfc_forest"]["status"] == "skipped" and "2 objects" in st["pfc_forest"]["reason"]
     assert st["forest"]["status"] == "skipped" and "descriptors" in st["forest"]["reason"]
     assert st["evaluation"]["status"] == "skipped"
