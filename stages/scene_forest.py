@@ -80,7 +80,7 @@ class SceneForestParams:
     validation_fraction : float
         Share of a training part's scenes held out to calibrate the forest.
     n_trees, max_depth, min_samples_leaf, max_features, hard_negative_weight,
-    balanced_bootstrap, class_weight, laplace, oob_weights, calibrate, tau_p, tau_c_m, tau_r :
+    balanced_bootstrap, samples_per_class, class_weight, laplace, oob_weights, calibrate, tau_p, tau_c_m, tau_r :
         The forest (METHODS D; ``tau_r`` in metres of reach margin).
     trees_per_task : int
         Trees fitted by one task (a task is ~tens of ms of work; one tree would drown the
@@ -100,6 +100,7 @@ class SceneForestParams:
     max_features: str | int | float = "sqrt"
     hard_negative_weight: float = 3.0
     balanced_bootstrap: bool = True
+    samples_per_class: int | None = None
     class_weight: str | None = "balanced"
     laplace: bool = True
     oob_weights: bool = True
@@ -130,7 +131,8 @@ class SceneForestParams:
         return ForestParams(
             n_trees=self.n_trees, max_depth=self.max_depth, min_samples_leaf=self.min_samples_leaf,
             max_features=self.max_features, hard_negative_weight=self.hard_negative_weight,
-            balanced_bootstrap=self.balanced_bootstrap, class_weight=self.class_weight,
+            balanced_bootstrap=self.balanced_bootstrap, samples_per_class=self.samples_per_class,
+            class_weight=self.class_weight,
             laplace=self.laplace, oob_weights=self.oob_weights, calibrate=self.calibrate,
             tau_p=self.tau_p, tau_c_m=self.tau_c_m, tau_r=self.tau_r)
 
