@@ -276,7 +276,8 @@ def _descriptors(ctx: UnitContext) -> UnitOutput:
     cands = ctx.load_table("candidates")
     res = compute_descriptors(ctx.frame(), cands, params=ctx.params, gripper=ctx.gripper)
     return UnitOutput(table=descriptor_table(cands, res.values),
-                      info={"group_seconds": res.seconds, "n_candidates": cands.num_rows})
+                      info={"group_seconds": res.seconds, "own_seconds": res.own_seconds,
+                            "prep_seconds": res.prep_seconds, "n_candidates": cands.num_rows})
 
 
 def _replicas(ctx: UnitContext) -> UnitOutput:

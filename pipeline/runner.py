@@ -341,6 +341,11 @@ def _stage_stats(plan: Plan, results: dict[str, list[dict]]) -> dict[str, Any]:
                 g: float(np.median([x[g] for x in groups])) for g in sorted(groups[0])}
             out[s.name]["candidates_median"] = float(np.median([r["n_candidates"] for r in rows
                                                                  if "n_candidates" in r]))
+            for part in ("own_seconds", "prep_seconds"):  # exact subset cost: own + shared preps
+                got = [r[part] for r in rows if r.get(part)]
+                if got:
+                    out[s.name][part + "_median"] = {
+                        g: float(np.median([x[g] for x in got])) for g in sorted(got[0])}
     return out
 
 
