@@ -32,3 +32,10 @@ params:
     n_candidates: 30
   replicas:
     n_replicas: 8
+  screening:
+    # the measured latency profile of J(k) (python bench/bench_latency_profile.py --store store,
+    # 24 default scenes of 30 candidates, one core): fixed numbers keep the selection
+    # deterministic whatever the machine's load during a run
+    group_seconds: {a: 0.00099, d: 0.00452, g: 0.00100, q: 0.00179, r: 0.00669}
+    prep_seconds: {color: 0.03899, depth: 0.04651}
+    forest_seconds: 0.000150

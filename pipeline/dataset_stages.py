@@ -56,6 +56,7 @@ class DatasetContext:
 
     params: Any
     seed: int
+    split_seed: int  # shared by every dataset stage: screening's folds are the forest's folds
     read: Callable[[str], Any]
     has: Callable[[str], bool]
     map: Callable
@@ -111,10 +112,8 @@ def _pfc_forest(ctx: DatasetContext) -> DatasetOutput:
     return DatasetOutput(tables={"pfc_predictions": res.predictions}, info=info)
 
 
-def _forest(ctx: DatasetContext) -> DatasetOutput:
-    from graspforge.stages.forest import predict_proba_fast, save_forest
-    from graspforge.stages.scene_forest import _filled, feature_matrix, scene_forest
-
+def _scene_inputs(ctx: DatasetContext):
+    """Descriptors, labels and replica values (aligned by candidate id) of the scene stages."""
     descriptors = ctx.read("descriptors")
     labels = ctx.read("candidate_labels")
     replicas = None
@@ -122,14 +121,74 @@ def _forest(ctx: DatasetContext) -> DatasetOutput:
         r = ctx.read("replicas")
         replicas = {"candidate_id": r["index"].column("candidate_id").to_numpy(),
                     "values": np.asarray(r["arrays"]["values"][:])}
-    res = scene_forest(descriptors, labels, replicas, params=ctx.params, seed=ctx.seed, map=ctx.map)
+    return descriptors, labels, replicas
+
+
+def _screening(ctx: DatasetContext) -> DatasetOutput:
+    from graspforge.schemas.descriptors import REGISTRY
+    from graspforge.stages.scene_forest import feature_matrix, hard_negatives
+    from graspforge.stages.selection import select_features
+    from graspforge.stages.splits import group_folds
+
+    descriptors, labels, replicas = _scene_inputs(ctx)
+    data = feature_matrix(descriptors, labels)
+    X, y, groups = data["X"], data["y"], data["frame_id"].astype(str)
+    if len(set(groups)) < 2 or y.min() == y.max():
+        raise BadInput("screening needs labelled candidates of both classes in at least 2 scenes")
+    hard = hard_negatives(y, data["frame_id"], data["object_id"])
+    rep = None
+    if replicas is not None:
+        where = {int(c): i for i, c in enumerate(replicas["candidate_id"])}
+        idx = np.array([where.get(int(c), -1) for c in data["candidate_id"]])
+        vals = replicas["values"][np.maximum(idx, 0)]
+        vals[idx < 0] = np.nan
+        rep = vals
+    names = [d.name for d in REGISTRY]
+    families = [d.group for d in REGISTRY]
+    p = ctx.params
+    folds = group_folds(groups, p.n_folds, seed=ctx.split_seed)
+    n_folds = int(folds.max()) + 1
+    prov, curves, info = [], [], {}
+    for k in (*range(n_folds), -1):  # each outer training part, then all rows (the frozen set)
+        rows = np.flatnonzero(folds != k) if k >= 0 else np.arange(len(y))
+        res = select_features(X[rows], y[rows], hard[rows], groups[rows],
+                              None if rep is None else rep[rows], names=names, families=families,
+                              params=p.selection(), seed=ctx.seed + 1 + k, map=ctx.map)
+        t = res.provenance
+        prov.append(t.add_column(0, "fold", pa.array(np.full(t.num_rows, k, np.int32))))
+        c = res.curve
+        curves.append(pa.table({
+            "fold": pa.array(np.full(len(c["k"]), k, np.int32)), "k": pa.array(c["k"], pa.int32()),
+            "e_val": c["e_val"], "e_val_std": c["e_val_std"], "t_inf_s": c["t_inf"], "j": c["j"],
+            "chosen": pa.array(np.asarray(c["k"]) == res.k_star)}))
+        info[str(k)] = {"k_star": int(res.k_star), **{kk: v for kk, v in res.info.items()
+                                                       if isinstance(v, (int, float, str, dict))}}
+    spec = schemas.FEATURE_SELECTION
+    table = pa.concat_tables([t.select(spec.schema.names).cast(spec.schema) for t in prov])
+    return DatasetOutput(tables={"feature_selection": table,
+                                 "subset_curve": pa.concat_tables(curves).cast(schemas.SUBSET_CURVE.schema)},
+                         info={"folds": n_folds, "per_fold": info})
+
+
+def _forest(ctx: DatasetContext) -> DatasetOutput:
+    from graspforge.stages.forest import predict_proba_fast, save_forest
+    from graspforge.stages.scene_forest import _filled, feature_matrix, scene_forest
+
+    descriptors, labels, replicas = _scene_inputs(ctx)
+    selection = None
+    if ctx.has("feature_selection"):
+        fs = ctx.read("feature_selection").to_pandas()
+        fs = fs[fs.selected].sort_values(["fold", "rank"])
+        selection = {int(k): g["feature_index"].to_numpy(np.int64) for k, g in fs.groupby("fold")}
+    res = scene_forest(descriptors, labels, replicas, params=ctx.params, seed=ctx.seed, map=ctx.map,
+                       split_seed=ctx.split_seed, selection=selection)
     info = dict(res.info)
     # classifier time per scene: the final forest scoring that scene's candidates (median of 3)
     data = feature_matrix(descriptors, labels)
     frames = data["frame_id"].astype(str)
     per_scene = {}
     for f in np.unique(frames):
-        x = _filled(data["X"][frames == f], res.medians)
+        x = _filled(data["X"][frames == f][:, res.columns], res.medians)
         ts = []
         for _ in range(3):
             t0 = time.perf_counter()
@@ -140,7 +199,7 @@ def _forest(ctx: DatasetContext) -> DatasetOutput:
 
     def write_model(folder):
         save_forest(folder, res.forest, feature_names=res.feature_names,
-                    selected_indices=np.arange(len(res.feature_names)), seed=ctx.seed)
+                    selected_indices=res.columns, seed=ctx.seed)
         np.save(folder / "medians.npy", np.asarray(res.medians, dtype=np.float32), allow_pickle=False)
 
     return DatasetOutput(tables={"scene_predictions": res.predictions,
@@ -175,11 +234,16 @@ def _make() -> dict[str, DatasetStage]:
     from graspforge.stages.evaluation import EvaluationParams
     from graspforge.stages.pfc_forest import PfcForestParams
     from graspforge.stages.scene_forest import SceneForestParams
+    from graspforge.stages.selection import ScreeningParams
 
     table = [
         DatasetStage("pfc_forest", _pfc_forest, ("patch_pairs",), (), ("pfc_predictions",),
                      PfcForestParams, version=1, needs=("patch_pairs",)),
-        DatasetStage("forest", _forest, ("descriptors", "candidate_labels"), ("replicas",),
+        DatasetStage("screening", _screening, ("descriptors", "candidate_labels"), ("replicas",),
+                     ("feature_selection", "subset_curve"), ScreeningParams, version=1,
+                     needs=("descriptors", "candidate_labels", "replicas")),
+        DatasetStage("forest", _forest, ("descriptors", "candidate_labels"),
+                     ("replicas", "feature_selection"),
                      ("scene_predictions", "replica_predictions", FOREST_MODEL), SceneForestParams,
                      version=1, needs=("descriptors", "candidate_labels", "replicas")),
         DatasetStage("evaluation", _evaluation, (),
@@ -318,8 +382,9 @@ def run_dataset_stages(stages: list[DatasetStage], params: dict[str, Any], seed:
                               "info": marker.get("info", {}), "reason": marker.get("reason", "")}
             continue
         seed_st = int(unit_seed_sequence(seed, st.name, "dataset").generate_state(1, np.uint32)[0])
+        split = int(unit_seed_sequence(seed, "outer-splits", "dataset").generate_state(1, np.uint32)[0])
         ctx = DatasetContext(
-            params=params[st.name], seed=seed_st,
+            params=params[st.name], seed=seed_st, split_seed=split,
             read=lambda n, _p=present: store.read_dataset(n, _p[n]),
             has=lambda n, _p=present: n in _p, map=get_map(st.name), store=store,
             unit_markers=unit_markers)

@@ -775,12 +775,109 @@ def _pfc(run: _Run) -> str:
 
 # --- the page -------------------------------------------------------------------------------------
 
+# --- 6. feature screening -------------------------------------------------------------------
+
+_REASON_ORDER = ("selected", "redundant", "beyond_k", "gate", "unstable")
+
+
+def _screening(run: _Run) -> str:
+    fs, curve = run.table("feature_selection"), run.table("subset_curve")
+    if fs is None or fs.empty:
+        return _absent("Feature screening (no feature_selection dataset)")
+    final = fs[fs["fold"] == -1]
+    fams = sorted(set(final["family"]))
+    # pool contraction by family: initial -> stable -> past the gate -> selected
+    steps = [("initial", np.ones(len(final), bool)),
+             ("stable", (final["reason"] != "unstable").to_numpy()),
+             ("past the gate", (~final["reason"].isin(["unstable", "gate"])).to_numpy()),
+             ("selected", final["selected"].to_numpy())]
+    rows = [[name] + [int(m[(final["family"] == f).to_numpy()].sum()) for f in fams] + [int(m.sum())]
+            for name, m in steps]
+    out = ["<h3>Feature pool (frozen set, screened on all rows)</h3>",
+           _table(["step"] + [f"group {f}" for f in fams] + ["all"], rows,
+                  num_cols=set(range(1, len(fams) + 2)))]
+    fig = _new_figure(6.0, 3.2)
+    ax = fig.add_subplot()
+    xs = np.arange(len(steps))
+    bottom = np.zeros(len(steps))
+    for i, f in enumerate(fams):
+        vals = np.array([r[1 + i] for r in rows], dtype=float)
+        ax.bar(xs, vals, 0.6, bottom=bottom, label=f"group {f}")
+        bottom += vals
+    ax.set_xticks(xs, [n for n, _ in steps])
+    ax.set(ylabel="descriptors", title="Feature-pool contraction by group")
+    ax.legend(fontsize=8, ncols=len(fams))
+    out.append(_img(fig, "pool_contraction", "Stacked bars of descriptors per group at each screening step",
+                    "Descriptors left after each screening step, by physical origin group "
+                    "(a colour, d depth, g geometry, q quality, r reach/clearance)."))
+    per_fold = fs[fs["fold"] >= 0].groupby("fold")["selected"].sum()
+    if len(per_fold):
+        out.append(f'<p class="note">Selected per outer fold (screened on its training part only): '
+                   f'{", ".join(f"fold {int(k)}: {int(v)}" for k, v in per_fold.items())}; '
+                   f"frozen set: {int(final['selected'].sum())}.</p>")
+    if curve is not None and not curve.empty:
+        fig = _new_figure(7.5, 3.6)
+        ax1, ax2 = fig.subplots(1, 2)
+        for k, c in curve.groupby("fold"):
+            c = c.sort_values("k")
+            lab = "all rows (frozen)" if k == -1 else f"fold {int(k)}"
+            lw, alpha = (2.2, 1.0) if k == -1 else (1.0, 0.5)
+            ax1.plot(1e3 * c["t_inf_s"], c["e_val"], "o-", lw=lw, alpha=alpha, ms=3, label=lab)
+            ax2.plot(c["k"], c["j"], "o-", lw=lw, alpha=alpha, ms=3, label=lab)
+            ch = c[c["chosen"]]
+            ax1.plot(1e3 * ch["t_inf_s"], ch["e_val"], "k*", ms=11 if k == -1 else 6)
+            ax2.plot(ch["k"], ch["j"], "k*", ms=11 if k == -1 else 6)
+        ax1.set(xlabel="T_inf(k): feature + forest time per scene (ms, measured profile)",
+                ylabel="E_val(k) = 1 − balanced accuracy", title="Error against latency")
+        ax2.set(xlabel="k (features, in R order)", ylabel="J(k)", title="J(k); ★ = k*")
+        for a in (ax1, ax2):
+            a.grid(alpha=0.3)
+        ax2.legend(fontsize=7)
+        out.append(_img(fig, "subset_frontier", "Validation error against latency and J over k",
+                        "Inner-fold validation error of forests on the first k features against their "
+                        "measured-profile latency, and the objective J(k) = E_val + β·T_inf(k)/T_inf(p) + "
+                        "γ·k/p; the star marks k* of each outer fold and of the frozen set."))
+    met = run.metrics("scene")
+    if met is not None and (met["model"] == "forest_all").any():
+        out.append("<h3>Selected against unselected forest (out of fold)</h3>")
+        out.append(_metric_table(met, ["forest", "forest_all"],
+                                 ("f1", "roc_auc", "accuracy", "brier", "ece_width")))
+        comp = run.table("comparisons")
+        if comp is not None:
+            c = comp[comp["model"] == "forest_all"]
+            if len(c):
+                out.append(_comparisons_table(c))
+        rep = run.metrics("scene_replicas")
+        if rep is not None and (rep["model"] == "forest_all").any():
+            rows = []
+            for cond in ("clean", "lighting", "depth_dropout", "calibration", "all"):
+                row = [cond]
+                for m in ("forest", "forest_all"):
+                    r = rep[(rep["model"] == m) & (rep["condition"] == cond) & (rep["metric"] == "accuracy")]
+                    row.append(_ci(*r.iloc[0][["value", "ci_low", "ci_high"]]) if len(r) else "–")
+                rows.append(row)
+            out.append("<h4>Accuracy under perturbation</h4>")
+            out.append(_table(["condition", "selected forest", "unselected forest"], rows, num_cols={1, 2}))
+    sel = final[final["selected"]].sort_values("rank")
+    rows = [[r["name"], r["family"], _f(r["stability"]), _f(r["gate"]),
+             f"{_f(r['cpi_mean'], 4)} ± {_f(r['cpi_std'], 4)}", _f(r["redundancy"], 4)]
+            for _, r in sel.iterrows()]
+    counts = final["reason"].value_counts()
+    out.append("<h3>Frozen features and why the others left</h3>")
+    out.append("<p>" + ", ".join(f"{r}: {int(counts.get(r, 0))}" for r in _REASON_ORDER) + ".</p>")
+    out.append(_table(["feature", "group", "S", "G", "CPI ± sd", "R"], rows, num_cols={2, 3, 4, 5}))
+    out.append('<p class="note">Every descriptor\'s row (stability, gate, group, CPI, R, reason) per fold: '
+               "<code>graspforge query \"SELECT * FROM feature_selection\"</code>.</p>")
+    return "".join(out)
+
+
 def _page(run: _Run) -> str:
     sections = [("summary", "1. Run summary", lambda: _summary(run)),
                 ("scene", "2. Scene classifier", lambda: _scene(run)),
                 ("latency", "3. Latency per scene", lambda: _latency(run)),
                 ("robustness", "4. Robustness by perturbation condition", lambda: _robustness(run)),
-                ("pfc", "5. Patch-pair regression", lambda: _pfc(run))]
+                ("pfc", "5. Patch-pair regression", lambda: _pfc(run)),
+                ("screening", "6. Feature screening", lambda: _screening(run))]
     body = "".join(_section(a, t, f) for a, t, f in sections)
     nav = "".join(f'<a href="#{a}">{_e(t)}</a>' for a, t, _ in sections)
     made = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")

@@ -38,6 +38,8 @@ __all__ = [
     "METRICS",
     "COMPARISONS",
     "ACCEPTANCE",
+    "FEATURE_SELECTION",
+    "SUBSET_CURVE",
     "DATASETS",
     "descriptors_schema",
     "disc_size",
@@ -421,7 +423,7 @@ SCENE_PREDICTIONS = DatasetSpec(
 
 REPLICA_PREDICTIONS = DatasetSpec(
     name="replica_predictions",
-    version="1.0",
+    version="1.1",
     format="parquet",
     description="Forest scores of test candidates under each perturbation condition (METHODS E robustness).",
     schema=pa.schema(
@@ -429,6 +431,7 @@ REPLICA_PREDICTIONS = DatasetSpec(
             ("candidate_id", pa.int64()),
             ("frame_id", pa.string()),
             ("fold", pa.int32()),
+            ("model", pa.string()),  # "forest" (selected features) or "forest_all" (every descriptor)
             ("replica", pa.int32()),  # -1 for the clean frame
             ("condition", pa.string()),  # "clean", "lighting", "depth_dropout", "calibration", "all"
             ("label", pa.bool_()),
@@ -501,11 +504,61 @@ ACCEPTANCE = DatasetSpec(
     ),
 )
 
+FEATURE_SELECTION = DatasetSpec(
+    name="feature_selection",
+    version="1.0",
+    format="parquet",
+    description="Screening provenance per outer fold (-1: the frozen final set): why each descriptor left or stayed (METHODS C).",
+    schema=pa.schema(
+        [
+            ("fold", pa.int32()),  # outer fold whose training part was screened; -1 = all rows
+            ("feature_index", pa.int32()),  # column in the descriptor registry
+            ("name", pa.string()),
+            ("family", pa.string()),  # descriptor group a/d/g/q/r (physical origin)
+            ("stability", pa.float64()),  # S_j (Eq. 2)
+            ("stability_eps", pa.float64()),
+            ("stability_threshold", pa.float64()),
+            ("mutual_information", pa.float64()),  # nats
+            ("gate", pa.float64()),  # G_j (Eq. 3)
+            ("gate_threshold", pa.float64()),
+            ("group_id", pa.int32()),  # correlation group (Spearman, same family)
+            ("cpi_mean", pa.float64()),  # conditional permutation importance (Eq. 4)
+            ("cpi_std", pa.float64()),
+            ("cpi_rank", pa.int32()),
+            ("redundancy", pa.float64()),  # R_j (Eq. 5)
+            ("max_rho_above", pa.float64()),
+            ("redundant_with", pa.int32()),
+            ("rank", pa.int32()),  # position in the R order
+            ("k_star", pa.int32()),
+            ("selected", pa.bool_()),
+            ("reason", pa.string()),  # unstable, gate, redundant, beyond_k, selected
+        ]
+    ),
+)
+
+SUBSET_CURVE = DatasetSpec(
+    name="subset_curve",
+    version="1.0",
+    format="parquet",
+    description="J(k) = E_val(k) + beta T_inf(k)/T_inf(p) + gamma k/p over nested prefixes, per outer fold (METHODS C).",
+    schema=pa.schema(
+        [
+            ("fold", pa.int32()),
+            ("k", pa.int32()),
+            ("e_val", pa.float64()),  # inner-fold validation error (1 - balanced accuracy)
+            ("e_val_std", pa.float64()),
+            ("t_inf_s", pa.float64()),  # measured-profile latency per scene, s
+            ("j", pa.float64()),
+            ("chosen", pa.bool_()),  # k == k*
+        ]
+    ),
+)
+
 DATASETS: dict[str, DatasetSpec] = {
     s.name: s for s in (OBJECTS, GRASPS, ROBUSTNESS, PATCHES, PATCH_PAIRS, QUARANTINE, STABLE_POSES, FRAMES,
                         CANDIDATES, DESCRIPTORS, REPLICAS, REPLICA_PARAMS, CANDIDATE_LABELS,
                         PFC_PREDICTIONS, SCENE_PREDICTIONS, REPLICA_PREDICTIONS, METRICS, COMPARISONS,
-                        ACCEPTANCE)
+                        ACCEPTANCE, FEATURE_SELECTION, SUBSET_CURVE)
 }
 
 

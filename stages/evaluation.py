@@ -470,8 +470,12 @@ def _replica_rows(replicas: pa.Table, params: EvaluationParams, seed: int,
     """Forest metrics per perturbation condition, clusters = frames (all replicas of a frame)."""
     what = "replica predictions"
     _require(replicas, REPLICA_PREDICTIONS, what)
-    tbl = _sorted(replicas, ["condition", "frame_id", "candidate_id", "replica"])
+    has_model = "model" in replicas.column_names
+    tbl = _sorted(replicas, (["model"] if has_model else []) + ["condition", "frame_id", "candidate_id",
+                                                                "replica"])
     cond = _col(tbl, "condition", what).astype(str)
+    model = (_col(tbl, "model", what).astype(str) if has_model
+             else np.full(tbl.num_rows, params.replica_model, dtype=object).astype(str))
     frames = _col(tbl, "frame_id", what)
     y = _col(tbl, "label", what).astype(float)
     p = _col(tbl, "score", what, dtype=float)
@@ -479,13 +483,16 @@ def _replica_rows(replicas: pa.Table, params: EvaluationParams, seed: int,
     frame_ids, codes = _codes(frames)
     _, M = bootstrap_design(frame_ids, n_resamples=params.n_resamples, seed=seed,
                             design="replicas", strata=strata)
-    slices = _model_slices(cond)
-    known = [c for c in CONDITIONS if c in slices]
     rows = []
-    for c in known + sorted(set(slices) - set(CONDITIONS)):
-        sl = slices[c]
-        rows += _metric_rows("scene_replicas", params.replica_model, c, SCENE_METRICS, y[sl],
-                             p[sl], codes[sl], M, params)
+    for m in sorted(set(model), key=lambda x: (x != params.replica_model, x)):
+        in_m = model == m
+        slices = _model_slices(cond[in_m])
+        base = np.flatnonzero(in_m)
+        known = [c for c in CONDITIONS if c in slices]
+        for c in known + sorted(set(slices) - set(CONDITIONS)):
+            sl = base[slices[c]]
+            rows += _metric_rows("scene_replicas", m, c, SCENE_METRICS, y[sl], p[sl], codes[sl],
+                                 M, params)
     return rows
 
 

@@ -149,6 +149,8 @@ class SceneForestResult:
     info: dict[str, Any] = field(default_factory=dict)
     #: per outer fold, the candidate ids of its fitting, validation and test parts (for audit)
     splits: list[dict[str, np.ndarray]] = field(default_factory=list)
+    #: descriptor columns of the final forest (indices into the registry)
+    columns: np.ndarray | None = None
 
 
 # --- inputs ---------------------------------------------------------------------------------
@@ -217,9 +219,9 @@ def _filled(X: np.ndarray, med: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.where(np.isfinite(X), X, med[None, :]), dtype=np.float32)
 
 
-def _fit_trees_task(shared: dict, rows: np.ndarray, med: np.ndarray, seeds: np.ndarray,
-                    params: ForestParams) -> list:
-    x = _filled(shared["X"][rows], med)
+def _fit_trees_task(shared: dict, rows: np.ndarray, cols: np.ndarray, med: np.ndarray,
+                    seeds: np.ndarray, params: ForestParams) -> list:
+    x = _filled(shared["X"][rows][:, cols], med[cols])
     y, h = shared["y"][rows], shared["hard"][rows]
     return [fit_tree(x, y, h, params=params, seed=int(s)) for s in seeds]
 
@@ -253,7 +255,9 @@ def _sub_seed(seed: int, *key: int) -> int:
 
 
 def scene_forest(descriptors: pa.Table, labels: pa.Table, replicas: dict[str, Any] | None, *,
-                 params: SceneForestParams, seed: int, map: Map = serial_map) -> SceneForestResult:
+                 params: SceneForestParams, seed: int, map: Map = serial_map,
+                 split_seed: int | None = None,
+                 selection: dict[int, np.ndarray] | None = None) -> SceneForestResult:
     """Out-of-fold scores of the forest and its baselines; see the module docstring.
 
     Parameters
@@ -271,6 +275,13 @@ def scene_forest(descriptors: pa.Table, labels: pa.Table, replicas: dict[str, An
     map : callable
         ``map(fn, items, shared) -> [fn(shared, *item) for item in items]``, possibly on a
         cluster (the runner passes a Dask-backed one).
+    split_seed : int, optional
+        Seed of the outer folds (default ``seed``); the screening stage uses the same one, so
+        its per-fold selections belong to these folds.
+    selection : dict, optional
+        Outer fold → selected descriptor column indices (``-1``: the final set, fitted on all
+        rows). Then ``forest`` uses each fold's selection and ``forest_all`` (every descriptor,
+        the same tree seeds) is the unselected comparison.
 
     Returns
     -------
@@ -292,12 +303,23 @@ def scene_forest(descriptors: pa.Table, labels: pa.Table, replicas: dict[str, An
                        "the forest needs both classes (more scenes, or check candidate_labels)")
     hard = hard_negatives(y, data["frame_id"], data["object_id"])
     fp = params.forest_params()
-    folds = group_folds(groups, params.n_folds, seed=seed)
+    folds = group_folds(groups, params.n_folds, seed=seed if split_seed is None else split_seed)
     n_folds = int(folds.max()) + 1
+    all_cols = np.arange(X.shape[1])
+    if selection is not None:
+        got = sorted(k for k in selection if k >= 0)
+        if got != list(range(n_folds)) or -1 not in selection:
+            raise BadInput(f"the feature selection has folds {got} (+ final: {-1 in selection}); "
+                           f"the forest has {n_folds} folds: give screening and forest the same n_folds")
+        # "forest": the selected features of each fold; "forest_all": every descriptor
+        variants = {"forest": {k: np.asarray(selection[k], dtype=np.int64) for k in selection},
+                    "forest_all": {k: all_cols for k in (*range(n_folds), -1)}}
+    else:
+        variants = {"forest": {k: all_cols for k in (*range(n_folds), -1)}}
     shared = {"X": X, "y": y, "hard": hard}
     chunk = params.trees_per_task
 
-    # plan every task up front: forest trees of each fold and of the final model, baselines
+    # plan every task up front: forest trees of each fold and variant, the final model, baselines
     plans, tree_items, base_items = [], [], []
     bparams = BaselineParams()
     for k in range(n_folds + 1):
@@ -314,12 +336,18 @@ def scene_forest(descriptors: pa.Table, labels: pa.Table, replicas: dict[str, An
             raise BadInput(f"fold {k}: the fitting part has a single class; use fewer folds "
                            f"(params.forest.n_folds) or more scenes")
         med = _medians(X[fit_rows])
-        seeds = _seeds(seed, k, fp.n_trees)
-        first = len(tree_items)
-        for s in range(0, fp.n_trees, chunk):
-            tree_items.append((fit_rows, med, seeds[s:s + chunk], fp))
+        seeds = _seeds(seed, k, fp.n_trees)  # the same trees' seeds for every variant: paired
+        spans = {}
+        for v, cols_of in variants.items():
+            if k == n_folds and v != "forest":
+                continue  # only the selected forest becomes the run's model
+            cols = cols_of[k if k < n_folds else -1]
+            first = len(tree_items)
+            for s in range(0, fp.n_trees, chunk):
+                tree_items.append((fit_rows, cols, med, seeds[s:s + chunk], fp))
+            spans[v] = (first, len(tree_items), cols)
         plans.append({"train": train, "test": test, "fit": fit_rows, "val": val_rows, "med": med,
-                      "tasks": (first, len(tree_items))})
+                      "spans": spans})
         if k < n_folds:
             for b, name in enumerate(params.baselines):
                 base_items.append((name, train, test, bparams, _sub_seed(seed, 3, k, b)))
@@ -331,7 +359,7 @@ def scene_forest(descriptors: pa.Table, labels: pa.Table, replicas: dict[str, An
 
     cid, fid = data["candidate_id"], data["frame_id"]
     clearance, margin = _clearance(X), _reach_margin(X, params)
-    cols = condition_columns()
+    cond_cols = condition_columns()
     parts, rparts = [], []
     oof_raw = np.full(n, np.nan)
 
@@ -343,41 +371,43 @@ def scene_forest(descriptors: pa.Table, labels: pa.Table, replicas: dict[str, An
     rep_index = None
     if replicas is not None:
         rep_index = {int(c): i for i, c in enumerate(np.asarray(replicas["candidate_id"]))}
-    forests = []
+    final = final_cols = None
     for k, pl in enumerate(plans):
-        a, b = pl["tasks"]
-        trees = [t for chunk_trees in fitted[a:b] for t in chunk_trees]
-        forest = forest_from_trees(trees, n_features=X.shape[1], params=fp)
-        forests.append(forest)
-        if k == n_folds:
-            break
-        test = pl["test"]
-        raw_val = predict_proba_fast(forest.arrays, _filled(X[pl["val"]], pl["med"]))
-        cal = _calibration(raw_val, y[pl["val"]], fp)
-        raw = predict_proba_fast(forest.arrays, _filled(X[test], pl["med"]))
-        oof_raw[test] = raw
-        parts.append(block(test, k, "forest", apply_calibration(cal, raw)))
-        parts.append(block(test, k, "forest_uncalibrated", raw))
-        if rep_index is not None:
-            rparts.append(_replica_block(forest, cal, pl["med"], X, y, cid, fid, test, k,
-                                         replicas, rep_index, cols))
-    for (name, train, test, _, _), s in zip(base_items, base_scores):
+        for v, (a, b, cols) in pl["spans"].items():
+            trees = [t for chunk_trees in fitted[a:b] for t in chunk_trees]
+            forest = forest_from_trees(trees, n_features=len(cols), params=fp)
+            if k == n_folds:
+                final, final_cols = forest, cols
+                continue
+            test, med = pl["test"], pl["med"]
+            raw_val = predict_proba_fast(forest.arrays, _filled(X[pl["val"]][:, cols], med[cols]))
+            cal = _calibration(raw_val, y[pl["val"]], fp)
+            raw = predict_proba_fast(forest.arrays, _filled(X[test][:, cols], med[cols]))
+            parts.append(block(test, k, v, apply_calibration(cal, raw)))
+            if v == "forest":
+                oof_raw[test] = raw
+                parts.append(block(test, k, "forest_uncalibrated", raw))
+            if rep_index is not None:
+                rparts.append(_replica_block(forest, cal, med, cols, X, y, cid, fid, test, k, v,
+                                             replicas, rep_index, cond_cols))
+    for (name, train, test, _, _), sc in zip(base_items, base_scores):
         k = int(folds[test[0]])
-        parts.append(block(test, k, name, np.asarray(s, dtype=np.float64)))
+        parts.append(block(test, k, name, np.asarray(sc, dtype=np.float64)))
 
-    final = forests[-1]
-    final_cal = _calibration(oof_raw, y, fp)
-    final = Forest(arrays=final.arrays, params=fp, calibration=final_cal)
+    final = Forest(arrays=final.arrays, params=fp, calibration=_calibration(oof_raw, y, fp))
     predictions = _table(parts, SCENE_PREDICTIONS.schema, ("fold", "model", "frame_id", "candidate_id"))
     rpred = _table(rparts, REPLICA_PREDICTIONS.schema,
-                   ("fold", "frame_id", "candidate_id", "replica", "condition"))
+                   ("fold", "model", "frame_id", "candidate_id", "replica", "condition"))
     info = {"fit_seconds": fit_seconds, "folds": n_folds, "rows": n,
             "positives": int(y.sum()), "hard_negatives": int(hard.sum()),
-            "tasks": len(tree_items) + len(base_items)}
+            "tasks": len(tree_items) + len(base_items), "features": int(len(final_cols)),
+            "features_per_fold": [int(len(pl["spans"]["forest"][2])) for pl in plans[:n_folds]]}
     splits = [{part: cid[pl[part]] for part in ("fit", "val", "test")} for pl in plans[:n_folds]]
+    names = tuple(d.name for d in REGISTRY)
     return SceneForestResult(predictions=predictions, replica_predictions=rpred, forest=final,
-                             feature_names=tuple(d.name for d in REGISTRY),
-                             medians=plans[-1]["med"], info=info, splits=splits)
+                             feature_names=tuple(names[i] for i in final_cols),
+                             medians=plans[-1]["med"][final_cols], info=info, splits=splits,
+                             columns=np.asarray(final_cols, dtype=np.int64))
 
 
 def _calibration(raw: np.ndarray, y: np.ndarray, fp: ForestParams):
@@ -388,31 +418,37 @@ def _calibration(raw: np.ndarray, y: np.ndarray, fp: ForestParams):
     return fit_calibration(raw, y)
 
 
-def _replica_block(forest, cal, med, X, y, cid, fid, test, k, replicas, rep_index, cols):
+def _replica_block(forest, cal, med, cols, X, y, cid, fid, test, k, model, replicas, rep_index,
+                   cond_cols):
     """Calibrated scores of the test rows under every replica and condition, plus clean."""
     have = np.array([int(c) in rep_index for c in cid[test]], dtype=bool)
     rows = test[have]
+    Xr = X[rows]
+
+    def score(x):
+        return apply_calibration(cal, predict_proba_fast(forest.arrays, _filled(x[:, cols], med[cols])))
+
     out = {"candidate_id": [cid[rows]], "frame_id": [fid[rows]], "fold": [np.full(len(rows), k, np.int32)],
+           "model": [[model] * len(rows)],
            "replica": [np.full(len(rows), -1, np.int32)], "condition": [["clean"] * len(rows)],
-           "label": [y[rows].astype(bool)],
-           "score": [apply_calibration(cal, predict_proba_fast(forest.arrays, _filled(X[rows], med)))]}
+           "label": [y[rows].astype(bool)], "score": [score(Xr)]}
     if len(rows):
         vals = np.asarray(replicas["values"][np.array([rep_index[int(c)] for c in cid[rows]])])
         n_rep = vals.shape[1]
-        for cond, cc in cols.items():
-            Xc = np.repeat(X[rows][:, None, :], n_rep, axis=1)  # (R, B, D)
+        m = len(rows) * n_rep
+        for cond, cc in cond_cols.items():
+            Xc = np.repeat(Xr[:, None, :], n_rep, axis=1)  # (R, B, D)
             Xc[:, :, cc] = vals[:, :, cc]
-            p = apply_calibration(cal, predict_proba_fast(forest.arrays,
-                                                          _filled(Xc.reshape(-1, X.shape[1]), med)))
             out["candidate_id"].append(np.repeat(cid[rows], n_rep))
             out["frame_id"].append(np.repeat(fid[rows], n_rep))
-            out["fold"].append(np.full(len(rows) * n_rep, k, np.int32))
+            out["fold"].append(np.full(m, k, np.int32))
+            out["model"].append([model] * m)
             out["replica"].append(np.tile(np.arange(n_rep, dtype=np.int32), len(rows)))
-            out["condition"].append([cond] * (len(rows) * n_rep))
+            out["condition"].append([cond] * m)
             out["label"].append(np.repeat(y[rows].astype(bool), n_rep))
-            out["score"].append(p)
-    return {c: np.concatenate([np.asarray(v, dtype=object) if c in ("frame_id", "condition") else v
-                               for v in vs]) for c, vs in out.items()}
+            out["score"].append(score(Xc.reshape(-1, X.shape[1])))
+    return {c: np.concatenate([np.asarray(v, dtype=object) if c in ("frame_id", "condition", "model")
+                               else v for v in vs]) for c, vs in out.items()}
 
 
 def _table(parts: list[dict], schema: pa.Schema, sort: tuple[str, ...]) -> pa.Table:

@@ -20,6 +20,8 @@ from tests.helpers import dataset_files, ycb
 
 OBJECTS = ["011_banana", "055_baseball", "061_foam_brick", "005_tomato_soup_can"]
 FOREST = {"n_trees": 16, "trees_per_task": 8, "n_folds": 4}
+SCREEN = {"n_folds": 4, "n_inner": 2, "n_trees": 12, "trees_per_task": 12, "n_repeats": 2,
+          "k_grid": [4, 8, 16, 32]}
 PFC = {"n_trees": 8, "trees_per_task": 4, "n_folds": 4}
 
 
@@ -38,6 +40,7 @@ def _catalog(folder):
         },
         "params": {"grasps": {"n_grasps": 40}, "candidates": {"n_candidates": 24},
                    "replicas": {"n_replicas": 2}, "forest": FOREST, "pfc_forest": PFC,
+                   "screening": SCREEN,
                    "evaluation": {"n_resamples": 200}},
     }
     path = folder / "catalog.yaml"
@@ -61,11 +64,12 @@ def _read(store_root, name):
 def test_model_datasets_are_committed(run2):
     cat, store_root, result = run2
     stages = result.manifest["dataset_stages"]
-    for name in ("pfc_forest", "forest", "evaluation"):
+    for name in ("pfc_forest", "screening", "forest", "evaluation"):
         assert stages[name]["status"] == "ok", stages[name]
     labels = _read(store_root, "candidate_labels")
     preds = _read(store_root, "scene_predictions").to_pandas()
-    models = {"forest", "forest_uncalibrated", "logistic", "svm_rbf", "xgboost", "sklearn_rf"}
+    models = {"forest", "forest_all", "forest_uncalibrated", "logistic", "svm_rbf", "xgboost",
+              "sklearn_rf"}
     assert set(preds["model"]) == models
     # every labelled candidate is scored exactly once per model, out of fold
     for m, g in preds.groupby("model"):
@@ -98,14 +102,20 @@ def test_model_datasets_are_committed(run2):
 def test_forest_model_artifact_loads_and_scores(run2):
     cat, store_root, _ = run2
     art = Catalog(cat, store=store_root).load("forest_model")
-    assert art.feature_names == tuple(d.name for d in REGISTRY)
+    # the run's model is the forest on the frozen (screened on all rows) feature set
+    fs = _read(store_root, "feature_selection").to_pandas()
+    frozen = fs[(fs.fold == -1) & fs.selected].sort_values("rank")
+    assert list(art.selected_indices) == frozen["feature_index"].tolist()
+    names = [d.name for d in REGISTRY]
+    assert art.feature_names == tuple(names[i] for i in art.selected_indices)
     data = feature_matrix(_read(store_root, "descriptors"), _read(store_root, "candidate_labels"))
     med = np.load(Store(store_root).root / Store(store_root).current()["datasets"]["forest_model"]["path"]
                   / "medians.npy")
-    p = art.forest.predict_proba(_filled(data["X"], med))
+    x = data["X"][:, art.selected_indices]
+    p = art.forest.predict_proba(_filled(x, med))
     assert p.shape == (len(data["y"]),) and np.all((p >= 0) & (p <= 1))
     # the final forest saw every row: it must separate its own training data
-    raw = predict_proba_fast(art.forest.arrays, _filled(data["X"], med))
+    raw = predict_proba_fast(art.forest.arrays, _filled(x, med))
     assert raw[data["y"] == 1].mean() > raw[data["y"] == 0].mean()
 
 
@@ -162,7 +172,7 @@ def test_rerun_is_cached_and_writes_nothing(run2):
     cat, store_root, _ = run2
     before = dataset_files(store_root)
     again = run_pipeline(cat, store_root, RunOptions(workers=1, progress=False))
-    for name in ("pfc_forest", "forest", "evaluation"):
+    for name in ("pfc_forest", "screening", "forest", "evaluation"):
         assert again.manifest["dataset_stages"][name].get("cached") is True
     assert again.manifest["cluster"]["mode"].startswith("none")
     assert dataset_files(store_root) == before
@@ -173,7 +183,7 @@ def test_one_and_two_workers_give_identical_model_datasets(run2, tmp_path, clust
     run_pipeline(cat, tmp_path / "store", RunOptions(scheduler=cluster1, progress=False))
     a, b = dataset_files(store_root), dataset_files(tmp_path / "store")
     for name in ("scene_predictions", "replica_predictions", "pfc_predictions", "metrics",
-                 "comparisons", "acceptance", "forest_model"):
+                 "comparisons", "acceptance", "forest_model", "feature_selection", "subset_curve"):
         ka = {k: v for k, v in a.items() if k.startswith(name + "/")}
         kb = {k: v for k, v in b.items() if k.startswith(name + "/")}
         assert ka and ka == kb, name
@@ -192,3 +202,64 @@ def test_stages_without_enough_data_are_skipped_with_a_reason(tmp_path, cluster1
     assert st["forest"]["status"] == "skipped" and "descriptors" in st["forest"]["reason"]
     assert st["evaluation"]["status"] == "skipped"
     assert res.committed and "pfc_predictions" not in Store(tmp_path / "store").current()["datasets"]
+
+
+def test_screening_of_a_fold_never_sees_its_held_out_scenes(run2):
+    """Scramble the descriptors of one outer fold's test scenes: that fold's selection (and its
+    provenance numbers) must not move; the frozen set, screened on all rows, may."""
+    from graspforge.pipeline.dataset_stages import DatasetContext, _screening
+    from graspforge.stages.selection import ScreeningParams
+    from graspforge.stages.splits import group_folds
+
+    _, store_root, _ = run2
+    store = Store(store_root)
+    cur = store.current()["datasets"]
+    desc, labels = _read(store_root, "descriptors"), _read(store_root, "candidate_labels")
+    params = ScreeningParams(**{k: tuple(v) if isinstance(v, list) else v for k, v in SCREEN.items()})
+
+    def screen(descriptors):
+        ctx = DatasetContext(params=params, seed=11, split_seed=5,
+                             read=lambda n: descriptors if n == "descriptors" else
+                             (labels if n == "candidate_labels" else store.read_dataset(n, cur[n])),
+                             has=lambda n: n in ("descriptors", "candidate_labels", "replicas"),
+                             map=serial_map, store=store, unit_markers=lambda st: [])
+        return _screening(ctx).tables["feature_selection"].to_pandas()
+
+    base = screen(desc)
+    frames = np.asarray(labels["frame_id"].to_pylist())
+    folds = group_folds(np.unique(frames), 4, seed=5)
+    held = set(np.unique(frames)[folds == 0])
+    d = desc.to_pandas()
+    rng = np.random.default_rng(0)
+    rows = d.frame_id.isin(held).to_numpy()
+    cols = [c for c in d.columns if c not in ("candidate_id", "frame_id")]
+    d.loc[rows, cols] = rng.permutation(d.loc[rows, cols].to_numpy())  # scramble held-out rows
+    import pyarrow as pa
+    scrambled = screen(pa.Table.from_pandas(d, schema=desc.schema, preserve_index=False))
+    a, b = base[base.fold == 0].reset_index(drop=True), scrambled[scrambled.fold == 0].reset_index(drop=True)
+    assert a.equals(b), "fold 0's screening changed when only its held-out scenes changed"
+    assert not base[base.fold == -1].reset_index(drop=True).equals(
+        scrambled[scrambled.fold == -1].reset_index(drop=True)), "the scramble had no effect at all"
+
+
+def test_report_of_the_real_run_renders_every_figure_in_chromium(run2):
+    """The report of a real pipeline run (not synthetic tables): every section has its data,
+    every figure renders in headless Chromium, and the page logs nothing."""
+    import re
+
+    from graspforge.pipeline.report import build_report
+    from tests.browser import render_in_chromium
+
+    _, store_root, result = run2
+    path = build_report(store_root, result.run_id)
+    html = path.read_text()
+    assert 'class="section-error"' not in html and "not in this run" not in html
+    names = re.findall(r'data-figure="([^"]+)"', html)
+    assert {"roc", "pr", "reliability", "coverage", "latency_ecdf", "robustness", "pfc_residuals",
+            "pool_contraction", "subset_frontier"} <= set(names)
+    dom, console = render_in_chromium(path)
+    loaded = int(re.search(r'data-figures-loaded="(\d+)"', dom).group(1))
+    total = int(re.search(r'data-figures-total="(\d+)"', dom).group(1))
+    assert loaded == total == len(names)
+    assert console == []
+    assert "forest_all" in html  # the selected-against-unselected comparison is there

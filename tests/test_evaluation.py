@@ -344,7 +344,7 @@ def test_replica_conditions_and_frame_clusters():
         for rep in replicas:
             parts.append(pa.table({
                 "candidate_id": pa.array(np.arange(n), pa.int64()), "frame_id": frame,
-                "fold": pa.array(np.zeros(n, np.int32)),
+                "fold": pa.array(np.zeros(n, np.int32)), "model": ["forest"] * n,
                 "replica": pa.array(np.full(n, rep, np.int32)), "condition": [cond] * n,
                 "label": label, "score": np.round(rng.random(n), 2)}))
     rep_t = pa.concat_tables(parts).cast(REPLICA_PREDICTIONS.schema)
@@ -370,6 +370,15 @@ def test_replica_conditions_and_frame_clusters():
     assert (r["ci_low"], r["ci_high"]) == pytest.approx((lo, hi), abs=1e-12)
     # the scene path keeps its own clean rows
     assert len([r for r in out["metrics"].to_pylist() if r["path"] == "scene"]) == 8
+    # a second model (the unselected forest) gets its own rows, same numbers for the same scores
+    other = rep_t.set_column(rep_t.schema.get_field_index("model"), "model",
+                             pa.array(["forest_all"] * rep_t.num_rows))
+    both = evaluate_scene(scene, pa.concat_tables([rep_t, other]), params=FAST, seed=4)
+    rows2 = [r for r in both["metrics"].to_pylist() if r["path"] == "scene_replicas"]
+    assert [r["model"] for r in rows2] == ["forest"] * len(rows) + ["forest_all"] * len(rows)
+    for a, b in zip(rows, rows2[len(rows):]):
+        assert (a["condition"], a["metric"]) == (b["condition"], b["metric"])
+        assert a["value"] == b["value"] or (np.isnan(a["value"]) and np.isnan(b["value"]))
 
 
 # --------------------------------------------------------------------------------------------

@@ -20,7 +20,8 @@ from tests.browser import render_in_chromium
 SCENE_MODELS = ("forest", "forest_uncalibrated", "logistic", "svm_rbf", "xgboost", "sklearn_rf")
 PFC_MODELS = ("forest", "median", "antipodality_line")
 CONDITIONS = ("lighting", "depth_dropout", "calibration", "all")
-FULL_FIGURES = {"roc", "pr", "reliability", "coverage", "latency_ecdf", "robustness", "pfc_residuals"}
+FULL_FIGURES = {"roc", "pr", "reliability", "coverage", "latency_ecdf", "robustness", "pfc_residuals",
+                "pool_contraction", "subset_frontier"}
 
 
 # --- synthetic run ----------------------------------------------------------------------------
@@ -101,6 +102,7 @@ def _scene_tables(rng, replica_path="scene_replicas"):
             rep["candidate_id"] += list(range(frame.size))
             rep["frame_id"] += list(frame)
             rep["fold"] += [int(f[-3:]) % 3 for f in frame]
+            rep["model"] += ["forest"] * frame.size
             rep["replica"] += [r] * frame.size
             rep["condition"] += [cond] * frame.size
             rep["label"] += list(label)
@@ -130,6 +132,31 @@ def _stage(units, cached=0, quarantined=0):
             "unit_seconds_median": 0.0123}
 
 
+def _screening_tables():
+    """Provenance of 10 descriptors in two groups for fold 0 and the frozen set (fold -1), and
+    a J(k) curve per fold, shaped like the screening stage's outputs."""
+    reasons = ["selected", "selected", "redundant", "beyond_k", "gate", "unstable", "selected",
+               "beyond_k", "gate", "unstable"]
+    fs = {k: [] for k in schemas.FEATURE_SELECTION.schema.names}
+    for fold in (0, -1):
+        for j, r in enumerate(reasons):
+            row = {"fold": fold, "feature_index": j, "name": f"{'ad'[j % 2]}_feat{j}", "family": "ad"[j % 2],
+                   "stability": 0.4 if r == "unstable" else 0.95, "stability_eps": 1e-3,
+                   "stability_threshold": 0.6, "mutual_information": 0.01 * j, "gate": 0.2,
+                   "gate_threshold": 0.1, "group_id": j // 2, "cpi_mean": 0.01 / (j + 1),
+                   "cpi_std": 0.001, "cpi_rank": j, "redundancy": 0.01 / (j + 1), "max_rho_above": 0.1,
+                   "redundant_with": -1, "rank": j, "k_star": 3, "selected": r == "selected", "reason": r}
+            for k, v in row.items():
+                fs[k].append(v)
+    curve = {k: [] for k in schemas.SUBSET_CURVE.schema.names}
+    for fold in (0, -1):
+        for k in (1, 2, 3, 5):
+            for name, v in (("fold", fold), ("k", k), ("e_val", 0.3 / k), ("e_val_std", 0.01),
+                            ("t_inf_s", 0.01 * k), ("j", 0.3 / k + 0.02 * k), ("chosen", k == 3)):
+                curve[name].append(v)
+    return fs, curve
+
+
 def _make_run(root, run_id: str, *, scenes: bool, replica_path: str = "scene_replicas") -> Store:
     """A committed run as pipeline/runner.py leaves it: dataset versions, manifest, current.json."""
     store = Store(root)
@@ -149,6 +176,9 @@ def _make_run(root, run_id: str, *, scenes: bool, replica_path: str = "scene_rep
         stages.update({"frames": _stage(12), "candidates": _stage(12), "descriptors": _stage(12),
                        "evaluation": _stage(1)})
         manifest_extra["latency"] = {"scene_seconds": latency}
+        fs, curve = _screening_tables()
+        outputs["feature_selection"] = _commit(store, schemas.FEATURE_SELECTION, fs)
+        outputs["subset_curve"] = _commit(store, schemas.SUBSET_CURVE, curve)
     outputs["metrics"] = _commit(store, schemas.METRICS, {k: [m[k] for m in metrics] for k in
                                                           schemas.METRICS.schema.names})
     outputs["comparisons"] = _commit(store, schemas.COMPARISONS, {k: [c[k] for c in comps] for k in
