@@ -127,7 +127,7 @@ def _scene_inputs(ctx: DatasetContext):
 def _screening(ctx: DatasetContext) -> DatasetOutput:
     from graspforge.schemas.descriptors import REGISTRY
     from graspforge.stages.scene_forest import feature_matrix, hard_negatives
-    from graspforge.stages.selection import select_features
+    from graspforge.stages.selection import ranked_selection, select_features, variant_params
     from graspforge.stages.splits import group_folds
 
     descriptors, labels, replicas = _scene_inputs(ctx)
@@ -149,25 +149,56 @@ def _screening(ctx: DatasetContext) -> DatasetOutput:
     folds = group_folds(groups, p.n_folds, seed=ctx.split_seed)
     n_folds = int(folds.max()) + 1
     prov, curves, info = [], [], {}
-    for k in (*range(n_folds), -1):  # each outer training part, then all rows (the frozen set)
-        rows = np.flatnonzero(folds != k) if k >= 0 else np.arange(len(y))
-        res = select_features(X[rows], y[rows], hard[rows], groups[rows],
-                              None if rep is None else rep[rows], names=names, families=families,
-                              params=p.selection(), seed=ctx.seed + 1 + k, map=ctx.map)
+
+    def add(res, k, variant):
         t = res.provenance
-        prov.append(t.add_column(0, "fold", pa.array(np.full(t.num_rows, k, np.int32))))
+        prov.append(t.add_column(0, "fold", pa.array(np.full(t.num_rows, k, np.int32)))
+                     .add_column(1, "variant", pa.array([variant] * t.num_rows)))
         c = res.curve
         curves.append(pa.table({
-            "fold": pa.array(np.full(len(c["k"]), k, np.int32)), "k": pa.array(c["k"], pa.int32()),
-            "e_val": c["e_val"], "e_val_std": c["e_val_std"], "t_inf_s": c["t_inf"], "j": c["j"],
-            "chosen": pa.array(np.asarray(c["k"]) == res.k_star)}))
+            "fold": pa.array(np.full(len(c["k"]), k, np.int32)), "variant": [variant] * len(c["k"]),
+            "k": pa.array(c["k"], pa.int32()), "e_val": c["e_val"], "e_val_std": c["e_val_std"],
+            "t_inf_s": c["t_inf"], "j": c["j"], "chosen": pa.array(np.asarray(c["k"]) == res.k_star)}))
+
+    sp = p.selection()
+    for k in (*range(n_folds), -1):  # each outer training part, then all rows (the frozen set)
+        rows = np.flatnonzero(folds != k) if k >= 0 else np.arange(len(y))
+        args = (X[rows], y[rows], hard[rows], groups[rows], None if rep is None else rep[rows])
+        kw = {"names": names, "families": families, "seed": ctx.seed + 1 + k, "map": ctx.map}
+        res = select_features(*args, params=sp, **kw)
+        add(res, k, "main")
         info[str(k)] = {"k_star": int(res.k_star), **{kk: v for kk, v in res.info.items()
                                                        if isinstance(v, (int, float, str, dict))}}
+        if k < 0:
+            continue  # the variants are compared out of fold only
+        for v in p.variants:
+            if v in ("impurity_ranked", "permutation_ranked"):  # same size k* as the main set
+                top = ranked_selection(X[rows], y[rows], hard[rows], groups[rows], res.k_star,
+                                       method=v, params=sp, seed=ctx.seed + 1 + k)
+                prov.append(_ranked_provenance(top, k, v, names, families, res.k_star))
+            else:
+                add(select_features(*args, params=variant_params(sp, v), **kw), k, v)
     spec = schemas.FEATURE_SELECTION
     table = pa.concat_tables([t.select(spec.schema.names).cast(spec.schema) for t in prov])
-    return DatasetOutput(tables={"feature_selection": table,
-                                 "subset_curve": pa.concat_tables(curves).cast(schemas.SUBSET_CURVE.schema)},
+    curve = pa.concat_tables([c.cast(schemas.SUBSET_CURVE.schema) for c in curves])
+    return DatasetOutput(tables={"feature_selection": table, "subset_curve": curve},
                          info={"folds": n_folds, "per_fold": info})
+
+
+def _ranked_provenance(top, fold, variant, names, families, k_star) -> pa.Table:
+    """Provenance rows of a ranked baseline: its top-k set, no screening quantities."""
+    spec = schemas.FEATURE_SELECTION
+    n = len(names)
+    rank = np.full(n, -1, np.int32)
+    rank[top] = np.arange(len(top), dtype=np.int32)
+    sel = rank >= 0
+    cols = {f: pa.nulls(n, spec.schema.field(f).type) for f in spec.schema.names}
+    cols.update({"fold": pa.array(np.full(n, fold, np.int32)), "variant": pa.array([variant] * n),
+                 "feature_index": pa.array(np.arange(n, dtype=np.int32)), "name": pa.array(names),
+                 "family": pa.array(families), "rank": pa.array(np.where(sel, rank, None), pa.int32()),
+                 "k_star": pa.array(np.full(n, k_star, np.int32)), "selected": pa.array(sel),
+                 "reason": pa.array(np.where(sel, "selected", "beyond_k").tolist())})
+    return pa.table(cols, schema=spec.schema)
 
 
 def _forest(ctx: DatasetContext) -> DatasetOutput:
@@ -175,13 +206,16 @@ def _forest(ctx: DatasetContext) -> DatasetOutput:
     from graspforge.stages.scene_forest import _filled, feature_matrix, scene_forest
 
     descriptors, labels, replicas = _scene_inputs(ctx)
-    selection = None
+    selection = sets = None
     if ctx.has("feature_selection"):
         fs = ctx.read("feature_selection").to_pandas()
-        fs = fs[fs.selected].sort_values(["fold", "rank"])
-        selection = {int(k): g["feature_index"].to_numpy(np.int64) for k, g in fs.groupby("fold")}
+        fs = fs[fs.selected].sort_values(["variant", "fold", "rank"])
+        sets = {v: {int(k): g["feature_index"].to_numpy(np.int64) for k, g in gv.groupby("fold")}
+                for v, gv in fs.groupby("variant")}
+        selection = sets.pop("main")
     res = scene_forest(descriptors, labels, replicas, params=ctx.params, seed=ctx.seed, map=ctx.map,
-                       split_seed=ctx.split_seed, selection=selection)
+                       split_seed=ctx.split_seed, selection=selection,
+                       variant_selections=sets if selection is not None else None)
     info = dict(res.info)
     # classifier time per scene: the final forest scoring that scene's candidates (median of 3)
     data = feature_matrix(descriptors, labels)

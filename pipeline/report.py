@@ -784,6 +784,10 @@ def _screening(run: _Run) -> str:
     fs, curve = run.table("feature_selection"), run.table("subset_curve")
     if fs is None or fs.empty:
         return _absent("Feature screening (no feature_selection dataset)")
+    if "variant" in fs:
+        fs = fs[fs["variant"] == "main"]
+    if curve is not None and "variant" in curve:
+        curve = curve[curve["variant"] == "main"]
     final = fs[fs["fold"] == -1]
     fams = sorted(set(final["family"]))
     # pool contraction by family: initial -> stable -> past the gate -> selected
@@ -858,6 +862,24 @@ def _screening(run: _Run) -> str:
                 rows.append(row)
             out.append("<h4>Accuracy under perturbation</h4>")
             out.append(_table(["condition", "selected forest", "unselected forest"], rows, num_cols={1, 2}))
+    if met is not None:
+        ab = [m for m in sorted(set(met["model"])) if m.startswith("forest[")]
+        if ab:
+            out.append("<h3>Ablations and ranked baselines (same folds, same tree seeds)</h3>")
+            out.append(_metric_table(met, ["forest", *ab, "forest_all", "forest_uncalibrated"],
+                                     ("f1", "roc_auc", "brier", "ece_width")))
+            comp = run.table("comparisons")
+            if comp is not None:
+                c = comp[comp["model"].isin([*ab, "forest_all", "forest_uncalibrated"])]
+                if len(c):
+                    out.append(_comparisons_table(c))
+            out.append('<p class="note"><code>forest[no_stability]</code>, <code>[marginal]</code>, '
+                       "<code>[no_latency]</code>: screening without the stability filter, with ordinary "
+                       "permutation, without the latency term; <code>[no_balancing]</code>: an ordinary "
+                       "bootstrap; <code>forest_uncalibrated</code>: no calibration; "
+                       "<code>[impurity_ranked]</code>, <code>[permutation_ranked]</code>: the top k* "
+                       "descriptors by impurity or permutation importance alone. Paired sign-flip tests "
+                       "against <code>forest</code>, Holm-corrected within each family (all models).</p>")
     sel = final[final["selected"]].sort_values("rank")
     rows = [[r["name"], r["family"], _f(r["stability"]), _f(r["gate"]),
              f"{_f(r['cpi_mean'], 4)} ± {_f(r['cpi_std'], 4)}", _f(r["redundancy"], 4)]

@@ -512,6 +512,7 @@ FEATURE_SELECTION = DatasetSpec(
     schema=pa.schema(
         [
             ("fold", pa.int32()),  # outer fold whose training part was screened; -1 = all rows
+            ("variant", pa.string()),  # "main", or an ablation / ranked baseline (folds only)
             ("feature_index", pa.int32()),  # column in the descriptor registry
             ("name", pa.string()),
             ("family", pa.string()),  # descriptor group a/d/g/q/r (physical origin)
@@ -544,6 +545,7 @@ SUBSET_CURVE = DatasetSpec(
     schema=pa.schema(
         [
             ("fold", pa.int32()),
+            ("variant", pa.string()),
             ("k", pa.int32()),
             ("e_val", pa.float64()),  # inner-fold validation error (1 - balanced accuracy)
             ("e_val_std", pa.float64()),

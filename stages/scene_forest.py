@@ -32,7 +32,7 @@ the work.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -87,6 +87,10 @@ class SceneForestParams:
         scheduler in overhead).
     baselines : tuple of str
         Baselines fitted under the same split (any of :data:`.baselines.BASELINES`).
+    ablations : tuple of str
+        Forest ablations on the selected features: ``"no_balancing"`` (model
+        ``forest[no_balancing]``: an ordinary bootstrap). The "no calibration" ablation is always
+        there as ``forest_uncalibrated``; the screening ablations come from the screening stage.
     reach_min_m, reach_max_m : float
         Reach shell of the acceptance rule's reach margin ``min(reach - r_min, r_max - reach)``
         (defaults: the labelling stage's).
@@ -110,12 +114,17 @@ class SceneForestParams:
     tau_r: float = 0.0
     trees_per_task: int = 50
     baselines: tuple[str, ...] = BASELINES
+    ablations: tuple[str, ...] = ()
     reach_min_m: float = LabelParams.reach_min_m
     reach_max_m: float = LabelParams.reach_max_m
 
     def __post_init__(self):
-        if isinstance(self.baselines, list):
-            object.__setattr__(self, "baselines", tuple(self.baselines))
+        for name in ("baselines", "ablations"):
+            if isinstance(getattr(self, name), list):
+                object.__setattr__(self, name, tuple(getattr(self, name)))
+        if set(self.ablations) - {"no_balancing"}:
+            raise ValueError(f"unknown forest ablation(s) {sorted(set(self.ablations) - {'no_balancing'})}; "
+                             "known: no_balancing")
         unknown = sorted(set(self.baselines) - set(BASELINES))
         if unknown:
             raise ValueError(f"unknown baseline(s) {unknown}; known: {list(BASELINES)}")
@@ -257,7 +266,9 @@ def _sub_seed(seed: int, *key: int) -> int:
 def scene_forest(descriptors: pa.Table, labels: pa.Table, replicas: dict[str, Any] | None, *,
                  params: SceneForestParams, seed: int, map: Map = serial_map,
                  split_seed: int | None = None,
-                 selection: dict[int, np.ndarray] | None = None) -> SceneForestResult:
+                 selection: dict[int, np.ndarray] | None = None,
+                 variant_selections: dict[str, dict[int, np.ndarray]] | None = None
+                 ) -> SceneForestResult:
     """Out-of-fold scores of the forest and its baselines; see the module docstring.
 
     Parameters
@@ -282,6 +293,9 @@ def scene_forest(descriptors: pa.Table, labels: pa.Table, replicas: dict[str, An
         Outer fold → selected descriptor column indices (``-1``: the final set, fitted on all
         rows). Then ``forest`` uses each fold's selection and ``forest_all`` (every descriptor,
         the same tree seeds) is the unselected comparison.
+    variant_selections : dict, optional
+        Name → (outer fold → columns) of screening variants (ablations, impurity- or
+        permutation-ranked sets): each becomes model ``forest[<name>]`` with the same tree seeds.
 
     Returns
     -------
@@ -306,16 +320,20 @@ def scene_forest(descriptors: pa.Table, labels: pa.Table, replicas: dict[str, An
     folds = group_folds(groups, params.n_folds, seed=seed if split_seed is None else split_seed)
     n_folds = int(folds.max()) + 1
     all_cols = np.arange(X.shape[1])
+    every = {k: all_cols for k in (*range(n_folds), -1)}
     if selection is not None:
-        got = sorted(k for k in selection if k >= 0)
-        if got != list(range(n_folds)) or -1 not in selection:
-            raise BadInput(f"the feature selection has folds {got} (+ final: {-1 in selection}); "
-                           f"the forest has {n_folds} folds: give screening and forest the same n_folds")
+        _check_folds(selection, n_folds, "the feature selection")
+        main = {k: np.asarray(selection[k], dtype=np.int64) for k in selection}
         # "forest": the selected features of each fold; "forest_all": every descriptor
-        variants = {"forest": {k: np.asarray(selection[k], dtype=np.int64) for k in selection},
-                    "forest_all": {k: all_cols for k in (*range(n_folds), -1)}}
+        variants = {"forest": (main, fp), "forest_all": (every, fp)}
     else:
-        variants = {"forest": {k: all_cols for k in (*range(n_folds), -1)}}
+        main = every
+        variants = {"forest": (every, fp)}
+    for name, sel in (variant_selections or {}).items():  # screening ablations / ranked baselines
+        _check_folds(sel, n_folds, f"the {name} selection", final=False)
+        variants[f"forest[{name}]"] = ({k: np.asarray(c, dtype=np.int64) for k, c in sel.items()}, fp)
+    if "no_balancing" in params.ablations:  # an ordinary bootstrap on the same features
+        variants["forest[no_balancing]"] = (main, replace(fp, balanced_bootstrap=False))
     shared = {"X": X, "y": y, "hard": hard}
     chunk = params.trees_per_task
 
@@ -338,14 +356,14 @@ def scene_forest(descriptors: pa.Table, labels: pa.Table, replicas: dict[str, An
         med = _medians(X[fit_rows])
         seeds = _seeds(seed, k, fp.n_trees)  # the same trees' seeds for every variant: paired
         spans = {}
-        for v, cols_of in variants.items():
+        for v, (cols_of, fpv) in variants.items():
             if k == n_folds and v != "forest":
                 continue  # only the selected forest becomes the run's model
             cols = cols_of[k if k < n_folds else -1]
             first = len(tree_items)
             for s in range(0, fp.n_trees, chunk):
-                tree_items.append((fit_rows, cols, med, seeds[s:s + chunk], fp))
-            spans[v] = (first, len(tree_items), cols)
+                tree_items.append((fit_rows, cols, med, seeds[s:s + chunk], fpv))
+            spans[v] = (first, len(tree_items), cols, fpv)
         plans.append({"train": train, "test": test, "fit": fit_rows, "val": val_rows, "med": med,
                       "spans": spans})
         if k < n_folds:
@@ -373,9 +391,9 @@ def scene_forest(descriptors: pa.Table, labels: pa.Table, replicas: dict[str, An
         rep_index = {int(c): i for i, c in enumerate(np.asarray(replicas["candidate_id"]))}
     final = final_cols = None
     for k, pl in enumerate(plans):
-        for v, (a, b, cols) in pl["spans"].items():
+        for v, (a, b, cols, fpv) in pl["spans"].items():
             trees = [t for chunk_trees in fitted[a:b] for t in chunk_trees]
-            forest = forest_from_trees(trees, n_features=len(cols), params=fp)
+            forest = forest_from_trees(trees, n_features=len(cols), params=fpv)
             if k == n_folds:
                 final, final_cols = forest, cols
                 continue
@@ -387,7 +405,7 @@ def scene_forest(descriptors: pa.Table, labels: pa.Table, replicas: dict[str, An
             if v == "forest":
                 oof_raw[test] = raw
                 parts.append(block(test, k, "forest_uncalibrated", raw))
-            if rep_index is not None:
+            if rep_index is not None and v in ("forest", "forest_all"):
                 rparts.append(_replica_block(forest, cal, med, cols, X, y, cid, fid, test, k, v,
                                              replicas, rep_index, cond_cols))
     for (name, train, test, _, _), sc in zip(base_items, base_scores):
@@ -408,6 +426,13 @@ def scene_forest(descriptors: pa.Table, labels: pa.Table, replicas: dict[str, An
                              feature_names=tuple(names[i] for i in final_cols),
                              medians=plans[-1]["med"][final_cols], info=info, splits=splits,
                              columns=np.asarray(final_cols, dtype=np.int64))
+
+
+def _check_folds(selection: dict, n_folds: int, what: str, final: bool = True) -> None:
+    got = sorted(k for k in selection if k >= 0)
+    if got != list(range(n_folds)) or (final and -1 not in selection):
+        raise BadInput(f"{what} has folds {got}; the forest has {n_folds} folds: give screening "
+                       "and forest the same n_folds")
 
 
 def _calibration(raw: np.ndarray, y: np.ndarray, fp: ForestParams):

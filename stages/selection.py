@@ -69,8 +69,11 @@ from .forest import ForestParams, fit_tree, forest_from_trees, predict_proba_fas
 from .scene_forest import _filled, _medians, serial_map
 from .splits import group_folds
 
-__all__ = ["ScreeningParams", "SelectionParams", "SelectionResult", "balanced_error", "k_values",
-           "select_features"]
+__all__ = ["ScreeningParams", "SelectionParams", "SelectionResult", "VARIANTS", "balanced_error",
+           "k_values", "ranked_selection", "select_features", "variant_params"]
+
+#: screening variants the ``screening`` stage can add (METHODS E ablations and ranked baselines)
+VARIANTS = ("no_stability", "marginal", "no_latency", "impurity_ranked", "permutation_ranked")
 
 Map = Callable[[Callable[..., Any], Sequence[tuple], dict[str, Any]], list[Any]]
 
@@ -237,17 +240,83 @@ class ScreeningParams(SelectionParams):
     shared split seed, so fold ``k`` of screening is fold ``k`` of the forest)."""
 
     n_folds: int = 5
+    variants: tuple[str, ...] = ()
 
     def __post_init__(self):
         super().__post_init__()
         if self.n_folds < 2:
             raise ValueError("n_folds must be at least 2")
+        if isinstance(self.variants, list):
+            object.__setattr__(self, "variants", tuple(self.variants))
+        unknown = sorted(set(self.variants) - set(VARIANTS))
+        if unknown:
+            raise ValueError(f"unknown screening variant(s) {unknown}; known: {list(VARIANTS)}")
+
+    def to_json(self) -> dict:
+        d = super().to_json()
+        d["variants"] = list(d["variants"])
+        return d
 
     def selection(self) -> SelectionParams:
         """The per-fold selection params (everything but ``n_folds``)."""
         from dataclasses import fields
 
         return SelectionParams(**{f.name: getattr(self, f.name) for f in fields(SelectionParams)})
+
+
+def variant_params(params: SelectionParams, variant: str) -> SelectionParams:
+    """The selection params of an ablation variant (the ranked baselines use ``params``)."""
+    from dataclasses import replace
+
+    return {"no_stability": lambda: replace(params, stability_filter=False),
+            "marginal": lambda: replace(params, conditional=False),
+            "no_latency": lambda: replace(params, latency_term=False)}.get(variant, lambda: params)()
+
+
+def ranked_selection(X, y, hard, groups, k: int, *, method: str, params: SelectionParams,
+                     seed: int) -> np.ndarray:
+    """The top ``k`` descriptors by one importance over the whole pool (the baselines of METHODS E).
+
+    ``method="impurity_ranked"``: mean decrease in impurity of a class-balanced scikit-learn
+    random forest (the provisional forest's size and depth) fitted on all the given rows.
+    ``method="permutation_ranked"``: ordinary (marginal) permutation importance of the
+    provisional balanced forest fitted on the first inner fold's training scenes, scored on its
+    validation scenes (Brier loss). Neither uses stability, the gate, groups or redundancy: they
+    are what screening is compared against, at the same size ``k``.
+
+    Returns
+    -------
+    int64 (k,)
+        Column indices, most important first (ties to the smaller index).
+    """
+    from sklearn.ensemble import RandomForestClassifier
+
+    from .forest import fit_forest
+    from .screening import conditional_permutation_importance
+    from .splits import group_folds
+
+    X = np.asarray(X, dtype=np.float32)
+    y = np.asarray(y).astype(np.int8)
+    k = int(min(max(k, 1), X.shape[1]))
+    if method == "impurity_ranked":
+        xf = _filled(X, _medians(X))
+        rf = RandomForestClassifier(n_estimators=params.n_trees, max_depth=params.max_depth,
+                                    min_samples_leaf=params.min_samples_leaf,
+                                    class_weight="balanced_subsample", random_state=seed, n_jobs=1)
+        imp = rf.fit(xf, y).feature_importances_
+    elif method == "permutation_ranked":
+        folds = group_folds(np.asarray(groups).astype(str), max(2, params.n_inner), seed=seed)
+        tr, va = folds != 0, folds == 0
+        med = _medians(X[tr])
+        rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(7,)))
+        forest = fit_forest(_filled(X[tr], med), y[tr], np.asarray(hard)[tr],
+                            params=params.forest_params(), rng=rng)
+        imp, _ = conditional_permutation_importance(
+            forest.arrays, _filled(X[va], med), y[va], np.arange(X.shape[1]),
+            n_repeats=params.n_repeats, seed=seed, conditional=False)
+    else:
+        raise ValueError(f"unknown ranking {method!r}")
+    return np.lexsort((np.arange(X.shape[1]), -np.nan_to_num(imp, nan=-np.inf)))[:k].astype(np.int64)
 
 
 @dataclass

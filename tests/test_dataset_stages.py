@@ -19,9 +19,10 @@ from graspforge.stages.scene_forest import SceneForestParams, _filled, feature_m
 from tests.helpers import dataset_files, ycb
 
 OBJECTS = ["011_banana", "055_baseball", "061_foam_brick", "005_tomato_soup_can"]
-FOREST = {"n_trees": 16, "trees_per_task": 8, "n_folds": 4}
+FOREST = {"n_trees": 16, "trees_per_task": 8, "n_folds": 4, "ablations": ["no_balancing"]}
 SCREEN = {"n_folds": 4, "n_inner": 2, "n_trees": 12, "trees_per_task": 12, "n_repeats": 2,
-          "k_grid": [4, 8, 16, 32]}
+          "k_grid": [4, 8, 16, 32],
+          "variants": ["no_stability", "marginal", "no_latency", "impurity_ranked", "permutation_ranked"]}
 PFC = {"n_trees": 8, "trees_per_task": 4, "n_folds": 4}
 
 
@@ -69,7 +70,8 @@ def test_model_datasets_are_committed(run2):
     labels = _read(store_root, "candidate_labels")
     preds = _read(store_root, "scene_predictions").to_pandas()
     models = {"forest", "forest_all", "forest_uncalibrated", "logistic", "svm_rbf", "xgboost",
-              "sklearn_rf"}
+              "sklearn_rf", "forest[no_stability]", "forest[marginal]", "forest[no_latency]",
+              "forest[impurity_ranked]", "forest[permutation_ranked]", "forest[no_balancing]"}
     assert set(preds["model"]) == models
     # every labelled candidate is scored exactly once per model, out of fold
     for m, g in preds.groupby("model"):
@@ -104,7 +106,7 @@ def test_forest_model_artifact_loads_and_scores(run2):
     art = Catalog(cat, store=store_root).load("forest_model")
     # the run's model is the forest on the frozen (screened on all rows) feature set
     fs = _read(store_root, "feature_selection").to_pandas()
-    frozen = fs[(fs.fold == -1) & fs.selected].sort_values("rank")
+    frozen = fs[(fs.fold == -1) & (fs.variant == "main") & fs.selected].sort_values("rank")
     assert list(art.selected_indices) == frozen["feature_index"].tolist()
     names = [d.name for d in REGISTRY]
     assert art.feature_names == tuple(names[i] for i in art.selected_indices)

@@ -140,7 +140,7 @@ def _screening_tables():
     fs = {k: [] for k in schemas.FEATURE_SELECTION.schema.names}
     for fold in (0, -1):
         for j, r in enumerate(reasons):
-            row = {"fold": fold, "feature_index": j, "name": f"{'ad'[j % 2]}_feat{j}", "family": "ad"[j % 2],
+            row = {"fold": fold, "variant": "main", "feature_index": j, "name": f"{'ad'[j % 2]}_feat{j}", "family": "ad"[j % 2],
                    "stability": 0.4 if r == "unstable" else 0.95, "stability_eps": 1e-3,
                    "stability_threshold": 0.6, "mutual_information": 0.01 * j, "gate": 0.2,
                    "gate_threshold": 0.1, "group_id": j // 2, "cpi_mean": 0.01 / (j + 1),
@@ -151,7 +151,7 @@ def _screening_tables():
     curve = {k: [] for k in schemas.SUBSET_CURVE.schema.names}
     for fold in (0, -1):
         for k in (1, 2, 3, 5):
-            for name, v in (("fold", fold), ("k", k), ("e_val", 0.3 / k), ("e_val_std", 0.01),
+            for name, v in (("fold", fold), ("variant", "main"), ("k", k), ("e_val", 0.3 / k), ("e_val_std", 0.01),
                             ("t_inf_s", 0.01 * k), ("j", 0.3 / k + 0.02 * k), ("chosen", k == 3)):
                 curve[name].append(v)
     return fs, curve
