@@ -23,6 +23,7 @@ Build a store first if there is none (about 90 s):
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
@@ -30,11 +31,9 @@ import statistics
 import sys
 import time
 from collections import Counter
-from pathlib import Path
 
 import numpy as np
-
-REPO = Path(__file__).resolve().parents[1]
+import pyarrow.compute as pc
 
 TABLES = ("feature_selection", "subset_curve")
 
@@ -42,7 +41,7 @@ TABLES = ("feature_selection", "subset_curve")
 def _warm():
     """Import the selection stack in a worker (so the first task pays no import time)."""
     import graspforge.stages.selection  # noqa: F401
-    from graspforge.stages import forest  # noqa: F401
+    from graspforge.stages import _forest_arrays, forest  # noqa: F401
 
     return os.getpid()
 
@@ -54,7 +53,6 @@ def main() -> int:
     args = ap.parse_args()
 
     from distributed import Client, LocalCluster
-
     from graspforge.pipeline.dataset_stages import DatasetContext, _screening, dask_map
     from graspforge.pipeline.seeds import unit_seed_sequence
     from graspforge.pipeline.store import Store
@@ -95,7 +93,7 @@ def main() -> int:
     print(f"store {store.root} (run {run_id}, seed {run_seed}): {n_rows} candidate rows, "
           f"{n_feat} descriptors, {n_scenes} scenes, {reps} replicas/row; "
           f"n_folds={params.n_folds}, n_inner={params.n_inner}, n_trees={params.n_trees}, "
-          f"n_repeats={params.n_repeats}")
+          f"n_repeats={params.n_repeats}, variants={list(getattr(params, 'variants', ())) or 'none'}")
     print(f"machine: {os.cpu_count()} CPUs visible (shared); repeats={args.repeats}")
 
     def run_once(map_fn):
@@ -113,27 +111,30 @@ def main() -> int:
         out = _screening(ctx)
         return time.perf_counter() - t0, out, calls
 
-    modes: dict[str, dict] = {}
-
-    def measure(name, map_fn, extra=""):
-        secs, out, calls = [], None, []
-        for _ in range(args.repeats):
-            s, out, calls = run_once(map_fn)
-            secs.append(s)
-        modes[name] = {"s": statistics.median(secs), "all": secs, "out": out, "calls": calls}
-        print(f"{name:>10}: {modes[name]['s']:7.2f} s median "
-              f"({', '.join(f'{x:.2f}' for x in secs)}){extra}")
-
-    measure("serial", serial_map)
-    for n in (1, 2):
-        t0 = time.perf_counter()
-        with LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                          dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
-                Client(cluster) as client:
+    # every mode is timed once per round, rounds interleaved (serial, 1 worker, 2 workers, ...)
+    # so a change of the shared machine's load hits all modes alike; both clusters stay up
+    modes: dict[str, dict] = {m: {"all": []} for m in ("serial", "1 worker", "2 workers")}
+    with contextlib.ExitStack() as stack:
+        maps, up = {"serial": serial_map}, {}
+        for n in (1, 2):
+            t0 = time.perf_counter()
+            cluster = stack.enter_context(LocalCluster(
+                n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
+                silence_logs=logging.ERROR))
+            client = stack.enter_context(Client(cluster))
             client.run(_warm)
-            up = time.perf_counter() - t0
-            measure(f"{n} worker{'s' if n > 1 else ''}", dask_map(client, label="screening"),
-                    extra=f"  [cluster start + warm-up {up:.1f} s, not counted]")
+            up[n] = time.perf_counter() - t0
+            maps[f"{n} worker{'s' if n > 1 else ''}"] = dask_map(client, label="screening")
+        print(f"cluster start + worker warm-up (not counted): 1 worker {up[1]:.1f} s, "
+              f"2 workers {up[2]:.1f} s")
+        for _ in range(args.repeats):
+            for name, map_fn in maps.items():
+                s, out, calls = run_once(map_fn)
+                modes[name]["all"].append(s)
+                modes[name].update(out=out, calls=calls)
+    for name, m in modes.items():
+        m["s"] = statistics.median(m["all"])
+        print(f"{name:>10}: {m['s']:7.2f} s median ({', '.join(f'{x:.2f}' for x in m['all'])})")
 
     # tasks per phase (from the map calls and the stage's own per-fold info)
     out = modes["serial"]["out"]
@@ -150,7 +151,7 @@ def main() -> int:
         print(f"  fold {k:>2}: rows {inf.get('rows')}, gated {inf.get('n_gated')}, "
               f"k*={inf['k_star']}, tasks {inf.get('tasks')}, serial phase1 {ph.get('phase1', 0):.2f} s,"
               f" phase2 {ph.get('phase2', 0):.2f} s, total {ph.get('total', 0):.2f} s")
-    if [c for c in modes["serial"]["calls"]] != modes["2 workers"]["calls"]:
+    if any(m["calls"] != modes["serial"]["calls"] for m in modes.values()):
         print("  (map calls differ between modes!)")
 
     s0, s1, s2 = modes["serial"]["s"], modes["1 worker"]["s"], modes["2 workers"]["s"]
@@ -160,13 +161,19 @@ def main() -> int:
     ref = modes["serial"]["out"].tables
     same = all(m["out"].tables[t].equals(ref[t]) for m in modes.values() for t in TABLES)
     print(f"identical across modes ({', '.join(TABLES)}): {'yes' if same else 'no'}")
-    committed = []
+    committed, drift = [], set()
     for t in TABLES:
-        if t in datasets:
-            stored = store.read_dataset(t, datasets[t])
-            committed.append(stored.equals(ref[t].cast(stored.schema)))
-    if committed:
-        print(f"identical to the store's committed tables: {'yes' if all(committed) else 'no'}")
+        if t not in datasets:
+            continue
+        stored, mine = store.read_dataset(t, datasets[t]), ref[t]
+        if "variant" in mine.schema.names and "variant" not in stored.schema.names:
+            mine = mine.filter(pc.equal(mine["variant"], "main"))  # older store: main only
+        cols = [c for c in stored.schema.names if c in mine.schema.names]
+        drift |= set(stored.schema.names) ^ set(mine.schema.names)
+        committed.append(stored.select(cols).equals(mine.select(cols).cast(stored.select(cols).schema)))
+    if committed:  # no: the store was built by other code or other params
+        note = f" (on the shared columns; schemas differ by {sorted(drift)})" if drift else ""
+        print(f"identical to the store's committed tables: {'yes' if all(committed) else 'no'}{note}")
     return 0
 
 

@@ -230,6 +230,9 @@ def _forest(ctx: DatasetContext) -> DatasetOutput:
             ts.append(time.perf_counter() - t0)
         per_scene[str(f)] = float(np.median(ts))
     info["forest_seconds_per_scene"] = per_scene
+    from graspforge.schemas.descriptors import REGISTRY
+
+    info["groups_needed"] = sorted({REGISTRY[int(i)].group for i in res.columns})
 
     def write_model(folder):
         save_forest(folder, res.forest, feature_names=res.feature_names,

@@ -623,10 +623,20 @@ def _latency(run: _Run) -> str:
            ylim=(0, 1.02), title="Latency per scene (ECDF)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
-    rows = [[name] + [_f(np.percentile(v, q), 2) for q in qs] + [_f(v.mean(), 2)]
-            for name, v in (("features", feat), ("forest", forest), ("total", total))]
+    parts = [("features (all 126)", feat), ("forest", forest), ("total", total)]
+    sel = np.array([float(v.get("features_selected_s", np.nan)) for v in lat.values()])[ok] * 1e3
+    groups = (run.manifest.get("latency") or {}).get("groups_needed")
+    if np.isfinite(sel).all() and sel.size:
+        tsel = np.sort(sel + forest)
+        ax.step(tsel, np.arange(1, tsel.size + 1) / tsel.size, where="post", color="#2ca02c", lw=1.8,
+                label=f"selected set (groups {', '.join(groups or [])})")
+        ax.legend(fontsize=8, loc="lower right")
+        parts += [("features (selected groups)", sel), ("total (selected)", sel + forest)]
+    rows = [[name] + [_f(np.percentile(v, q), 2) for q in qs] + [_f(v.mean(), 2)] for name, v in parts]
     return (_img(fig, "latency_ecdf", "Empirical CDF of the per-scene latency",
-                 "ECDF of the per-scene latency (descriptor computation + forest scoring) with p50, p90, p99.")
+                 "ECDF of the per-scene latency (descriptor computation + forest scoring) with p50, p90, "
+                 "p99 of all descriptors; in green, only the descriptor groups the frozen feature set needs "
+                 "(their own time plus the shared preparations they use, measured in the same units).")
             + _table(["part (ms)", "p50", "p90", "p99", "mean"], rows, num_cols={1, 2, 3, 4}))
 
 
@@ -784,6 +794,7 @@ def _screening(run: _Run) -> str:
     fs, curve = run.table("feature_selection"), run.table("subset_curve")
     if fs is None or fs.empty:
         return _absent("Feature screening (no feature_selection dataset)")
+    marginal = fs[fs["variant"] == "marginal"] if "variant" in fs else fs.iloc[:0]
     if "variant" in fs:
         fs = fs[fs["variant"] == "main"]
     if curve is not None and "variant" in curve:
@@ -841,6 +852,8 @@ def _screening(run: _Run) -> str:
                         "Inner-fold validation error of forests on the first k features against their "
                         "measured-profile latency, and the objective J(k) = E_val + β·T_inf(k)/T_inf(p) + "
                         "γ·k/p; the star marks k* of each outer fold and of the frozen set."))
+    if len(marginal):
+        out.append(_cpi_vs_marginal(fs, marginal))
     met = run.metrics("scene")
     if met is not None and (met["model"] == "forest_all").any():
         out.append("<h3>Selected against unselected forest (out of fold)</h3>")
@@ -891,6 +904,35 @@ def _screening(run: _Run) -> str:
     out.append('<p class="note">Every descriptor\'s row (stability, gate, group, CPI, R, reason) per fold: '
                "<code>graspforge query \"SELECT * FROM feature_selection\"</code>.</p>")
     return "".join(out)
+
+
+def _cpi_vs_marginal(main, marginal) -> str:
+    """Conditional against marginal permutation importance, per outer fold and feature."""
+    keys = ["fold", "feature_index"]
+    j = main[keys + ["cpi_mean", "group_id"]].merge(
+        marginal[keys + ["cpi_mean"]], on=keys, suffixes=("_cond", "_marg")).dropna(
+        subset=["cpi_mean_cond", "cpi_mean_marg"])
+    if j.empty:
+        return ""
+    size = j.groupby(["fold", "group_id"])["feature_index"].transform("count")
+    grouped = (size > 1).to_numpy()
+    fig = _new_figure(5.2, 4.2)
+    ax = fig.add_subplot()
+    ax.scatter(j["cpi_mean_marg"][~grouped], j["cpi_mean_cond"][~grouped], s=10, alpha=0.5,
+               color="#7f7f7f", label="alone in its group")
+    ax.scatter(j["cpi_mean_marg"][grouped], j["cpi_mean_cond"][grouped], s=14, alpha=0.8,
+               color="#d62728", label="in a correlated group")
+    lim = [min(j["cpi_mean_marg"].min(), j["cpi_mean_cond"].min(), 0),
+           max(j["cpi_mean_marg"].max(), j["cpi_mean_cond"].max())]
+    ax.plot(lim, lim, "k--", lw=0.8, label="equal")
+    ax.set(xlabel="marginal permutation importance (Brier increase)",
+           ylabel="conditional permutation importance", title="CPI against marginal importance")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _img(fig, "cpi_vs_marginal", "Scatter of conditional against marginal permutation importance",
+                "Each point is a descriptor of the gated pool in one outer fold: permuting it within strata "
+                "of its correlated partners (y) against permuting it freely (x). Correlated members (red) "
+                "fall below the diagonal where a partner carries the same information.")
 
 
 def _page(run: _Run) -> str:

@@ -413,10 +413,20 @@ def _latency_notes(plan: Plan, store: Store, ds_stats: dict[str, dict]) -> dict[
     forest = ds_stats.get("forest", {}).get("info", {})
     per_scene = forest.get("forest_seconds_per_scene")
     if per_scene:
-        feat = {m["entry_id"]: m.get("seconds", 0.0) for m in _ok_markers(plan, store, "descriptors")}
-        out["latency"] = {"scene_seconds": {f: {"features_s": float(feat.get(f, float("nan"))),
-                                                "forest_s": float(s)}
-                                            for f, s in sorted(per_scene.items())}}
+        markers = {m["entry_id"]: m for m in _ok_markers(plan, store, "descriptors")}
+        groups = forest.get("groups_needed")  # descriptor groups of the frozen feature set
+        scenes = {}
+        for f, s in sorted(per_scene.items()):
+            m = markers.get(f, {})
+            row = {"features_s": float(m.get("seconds", float("nan"))), "forest_s": float(s)}
+            if groups is not None and m.get("own_seconds") and m.get("prep_seconds"):
+                from graspforge.stages.descriptors import GROUP_PREPS
+
+                preps = {q for g in groups for q in GROUP_PREPS[g]}
+                row["features_selected_s"] = float(sum(m["own_seconds"][g] for g in groups)
+                                                   + sum(m["prep_seconds"][q] for q in preps))
+            scenes[f] = row
+        out["latency"] = {"scene_seconds": scenes, "groups_needed": groups}
     pfc = ds_stats.get("pfc_forest", {}).get("info", {})
     if "predict_ms_per_grasp" in pfc:
         out["pfc_timing"] = {k: pfc[k] for k in ("predict_ms_per_grasp", "label_ms_per_grasp",

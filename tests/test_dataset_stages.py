@@ -98,6 +98,8 @@ def test_model_datasets_are_committed(run2):
     # latency and timing notes for the report
     lat = result.manifest["latency"]["scene_seconds"]
     assert set(lat) == set(preds["frame_id"]) and all(v["features_s"] > 0 for v in lat.values())
+    # the frozen set's own descriptor time: its groups' own work and preparations, at most all
+    assert all(0 < v["features_selected_s"] <= v["features_s"] for v in lat.values())
     assert result.manifest["pfc_timing"]["predict_ms_per_grasp"] > 0
 
 
@@ -258,7 +260,7 @@ def test_report_of_the_real_run_renders_every_figure_in_chromium(run2):
     assert 'class="section-error"' not in html and "not in this run" not in html
     names = re.findall(r'data-figure="([^"]+)"', html)
     assert {"roc", "pr", "reliability", "coverage", "latency_ecdf", "robustness", "pfc_residuals",
-            "pool_contraction", "subset_frontier"} <= set(names)
+            "pool_contraction", "subset_frontier", "cpi_vs_marginal"} <= set(names)
     dom, console = render_in_chromium(path)
     loaded = int(re.search(r'data-figures-loaded="(\d+)"', dom).group(1))
     total = int(re.search(r'data-figures-total="(\d+)"', dom).group(1))
