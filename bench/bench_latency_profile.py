@@ -39,6 +39,8 @@ def main() -> None:
     ap.add_argument("--store", default="store")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--frames", type=int, default=24)
+    ap.add_argument("--groups", help="also the per-scene latency of only these descriptor groups "
+                    "(comma-separated, e.g. r,q: the groups a frozen feature set needs)")
     args = ap.parse_args()
     try:
         os.sched_setaffinity(0, {0})
@@ -58,6 +60,10 @@ def main() -> None:
     rendered = [r for r in index if r["kind"] == "rendered"][: args.frames]
     own: dict[str, list[float]] = {}
     prep: dict[str, list[float]] = {}
+    scene_all, scene_sub = [], []
+    from graspforge.stages.descriptors import GROUP_PREPS
+
+    sub = args.groups.split(",") if args.groups else None
     kernel_s, numpy_s, per_frame = [], [], []
     names = list(model.feature_names)
     os.environ.pop("GRASPFORGE_NO_KERNEL", None)
@@ -86,6 +92,12 @@ def main() -> None:
             tn.append(time.perf_counter() - t0)
         kernel_s.append(float(np.median(tk)))
         numpy_s.append(float(np.median(tn)))
+        r0 = runs[len(runs) // 2]
+        scene_all.append(sum(r0.own_seconds.values()) + sum(r0.prep_seconds.values()) + kernel_s[-1])
+        if sub:
+            scene_sub.append(sum(r0.own_seconds[g] for g in sub)
+                             + sum(r0.prep_seconds[q] for q in {q for g in sub for q in GROUP_PREPS[g]})
+                             + kernel_s[-1])
     gs = {g: float(np.median(v)) for g, v in sorted(own.items())}
     ps = {p: float(np.median(v)) for p, v in sorted(prep.items())}
     fk, fn = float(np.median(kernel_s)), float(np.median(numpy_s))
@@ -96,7 +108,13 @@ def main() -> None:
     print(f"forest scoring per scene ({model.forest.arrays.n_trees} trees): kernel {1e3 * fk:.3f} ms, "
           f"numpy traversal {1e3 * fn:.3f} ms (numpy/kernel {fn / fk:.1f}x)")
     total = sum(gs.values()) + sum(ps.values()) + fk
-    print(f"all 126 descriptors + forest: {1e3 * total:.1f} ms per scene")
+    print(f"all 126 descriptors + forest: {1e3 * total:.1f} ms per scene (sum of medians)")
+    pct = lambda v, q: 1e3 * float(np.percentile(v, q))  # noqa: E731
+    print(f"per scene, all groups + forest: p50 {pct(scene_all, 50):.1f} ms, p99 {pct(scene_all, 99):.1f} ms")
+    if sub:
+        print(f"per scene, groups {','.join(sub)} + forest: p50 {pct(scene_sub, 50):.1f} ms, "
+              f"p99 {pct(scene_sub, 99):.1f} ms (all/subset at p50 "
+              f"{np.percentile(scene_all, 50) / np.percentile(scene_sub, 50):.2f}x)")
     print("\nparams:\n  screening:")
     print("    group_seconds: {" + ", ".join(f"{g}: {v:.5f}" for g, v in gs.items()) + "}")
     print("    prep_seconds: {" + ", ".join(f"{p}: {v:.5f}" for p, v in ps.items()) + "}")

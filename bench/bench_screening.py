@@ -4,7 +4,10 @@ Runs the real ``_screening`` adapter (every outer fold's training part, then all
 frozen set) on the store's committed descriptors, labels and replicas, with the
 ``ScreeningParams`` of the store's committing run (``runs/<id>/manifest.json`` →
 ``params.screening``) and the seeds the runner derives from that run's seed, so the result is
-the pipeline's own. Three ``map``s are timed, median over ``--repeats`` runs each:
+the pipeline's own. The inputs are read from the store once, before any timing (the figures
+are the stage's compute, not its reads). Three ``map``s are timed, median over ``--repeats``
+rounds, each round running every mode once in turn (serial, 1 worker, 2 workers; both clusters
+stay up) so a change of a shared machine's load hits all modes alike:
 
 - ``serial``: :func:`graspforge.stages.scene_forest.serial_map` (the in-process baseline);
 - ``1 worker`` / ``2 workers``: :func:`graspforge.pipeline.dataset_stages.dask_map` on a
