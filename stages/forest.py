@@ -70,6 +70,7 @@ __all__ = [
     "acceptance",
     "apply_calibration",
     "calibrate_forest",
+    "check_tree_params",
     "command_score",
     "draw_bootstrap",
     "export_arrays",
@@ -89,6 +90,20 @@ __all__ = [
 #: Version of the artifact layout written by :func:`save_forest`.
 SCHEMA_VERSION = "graspforge.forest/1"
 _FOREST_NPZ, _CAL_NPZ, _META_JSON = "forest.npz", "calibration.npz", "forest.json"
+
+
+def check_tree_params(n_trees: int, max_depth: int, min_samples_leaf: int, max_features) -> None:
+    """Validate the tree-shape params shared by the classification and regression forests."""
+    if n_trees < 1 or max_depth < 1 or min_samples_leaf < 1:
+        raise ValueError("n_trees, max_depth and min_samples_leaf must be at least 1")
+    mf = max_features
+    if isinstance(mf, str):
+        if mf not in ("sqrt", "log2"):
+            raise ValueError(f"max_features {mf!r}: use 'sqrt', 'log2', an int or a float")
+    elif isinstance(mf, bool) or not isinstance(mf, (int, float)):
+        raise TypeError(f"max_features {mf!r}: use 'sqrt', 'log2', an int or a float")
+    elif isinstance(mf, int) and mf < 1 or isinstance(mf, float) and not 0.0 < mf <= 1.0:
+        raise ValueError(f"max_features {mf!r} out of range")
 
 
 @dataclass(frozen=True)
@@ -153,16 +168,7 @@ class ForestParams:
     eta_m: float = 0.15
 
     def __post_init__(self):
-        if self.n_trees < 1 or self.max_depth < 1 or self.min_samples_leaf < 1:
-            raise ValueError("n_trees, max_depth and min_samples_leaf must be at least 1")
-        mf = self.max_features
-        if isinstance(mf, str):
-            if mf not in ("sqrt", "log2"):
-                raise ValueError(f"max_features {mf!r}: use 'sqrt', 'log2', an int or a float")
-        elif isinstance(mf, bool) or not isinstance(mf, (int, float)):
-            raise TypeError(f"max_features {mf!r}: use 'sqrt', 'log2', an int or a float")
-        elif isinstance(mf, int) and mf < 1 or isinstance(mf, float) and not 0.0 < mf <= 1.0:
-            raise ValueError(f"max_features {mf!r} out of range")
+        check_tree_params(self.n_trees, self.max_depth, self.min_samples_leaf, self.max_features)
         if not self.hard_negative_weight >= 1.0:
             raise ValueError("hard_negative_weight must be >= 1")
         if self.samples_per_class is not None and self.samples_per_class < 1:

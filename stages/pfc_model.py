@@ -53,7 +53,7 @@ from graspforge.schemas import PATCH_PAIRS
 
 from ._forest_arrays import ForestArrays
 from .errors import BadInput
-from .forest import TreeArrays, export_arrays
+from .forest import TreeArrays, check_tree_params, export_arrays
 from .patches import PatchParams
 
 __all__ = [
@@ -186,16 +186,7 @@ class RegressionForestParams:
     bootstrap: bool = True
 
     def __post_init__(self):
-        if self.n_trees < 1 or self.max_depth < 1 or self.min_samples_leaf < 1:
-            raise ValueError("n_trees, max_depth and min_samples_leaf must be at least 1")
-        mf = self.max_features
-        if isinstance(mf, str):
-            if mf not in ("sqrt", "log2"):
-                raise ValueError(f"max_features {mf!r}: use 'sqrt', 'log2', an int or a float")
-        elif isinstance(mf, bool) or not isinstance(mf, (int, float)):
-            raise TypeError(f"max_features {mf!r}: use 'sqrt', 'log2', an int or a float")
-        elif isinstance(mf, int) and mf < 1 or isinstance(mf, float) and not 0.0 < mf <= 1.0:
-            raise ValueError(f"max_features {mf!r} out of range")
+        check_tree_params(self.n_trees, self.max_depth, self.min_samples_leaf, self.max_features)
 
     def to_json(self) -> dict:
         return asdict(self)
