@@ -161,23 +161,40 @@ def _screening(ctx: DatasetContext) -> DatasetOutput:
             "t_inf_s": c["t_inf"], "j": c["j"], "chosen": pa.array(np.asarray(c["k"]) == res.k_star)}))
 
     sp = p.selection()
-    for k in (*range(n_folds), -1):  # each outer training part, then all rows (the frozen set)
+
+    def screen_fold(k):
+        """Every selection of one outer training part (k = -1: all rows, the frozen set)."""
         rows = np.flatnonzero(folds != k) if k >= 0 else np.arange(len(y))
         args = (X[rows], y[rows], hard[rows], groups[rows], None if rep is None else rep[rows])
         kw = {"names": names, "families": families, "seed": ctx.seed + 1 + k, "map": ctx.map}
-        res = select_features(*args, params=sp, **kw)
-        add(res, k, "main")
-        info[str(k)] = {"k_star": int(res.k_star), **{kk: v for kk, v in res.info.items()
-                                                       if isinstance(v, (int, float, str, dict))}}
-        if k < 0:
-            continue  # the variants are compared out of fold only
-        for v in p.variants:
+        main = select_features(*args, params=sp, **kw)
+        found = [("main", main)]
+        for v in (p.variants if k >= 0 else ()):  # the variants are compared out of fold only
             if v in ("impurity_ranked", "permutation_ranked"):  # same size k* as the main set
-                top = ranked_selection(X[rows], y[rows], hard[rows], groups[rows], res.k_star,
-                                       method=v, params=sp, seed=ctx.seed + 1 + k)
-                prov.append(_ranked_provenance(top, k, v, names, families, res.k_star))
+                found.append((v, ranked_selection(X[rows], y[rows], hard[rows], groups[rows],
+                                                  main.k_star, method=v, params=sp,
+                                                  seed=ctx.seed + 1 + k)))
             else:
-                add(select_features(*args, params=variant_params(sp, v), **kw), k, v)
+                found.append((v, select_features(*args, params=variant_params(sp, v), **kw)))
+        return found
+
+    # outer folds are independent: screen them side by side (each thread feeds the cluster its
+    # own small tasks, so the workers stay busy through every fold's driver-side steps);
+    # results are gathered per fold in fold order, so they never depend on which ends first
+    from concurrent.futures import ThreadPoolExecutor
+
+    ks = (*range(n_folds), -1)
+    with ThreadPoolExecutor(max_workers=min(len(ks), 3)) as pool:
+        per_fold = list(pool.map(screen_fold, ks))
+    for k, found in zip(ks, per_fold):
+        main = found[0][1]
+        info[str(k)] = {"k_star": int(main.k_star), **{kk: v for kk, v in main.info.items()
+                                                        if isinstance(v, (int, float, str, dict))}}
+        for v, res in found:
+            if isinstance(res, np.ndarray):
+                prov.append(_ranked_provenance(res, k, v, names, families, main.k_star))
+            else:
+                add(res, k, v)
     spec = schemas.FEATURE_SELECTION
     table = pa.concat_tables([t.select(spec.schema.names).cast(spec.schema) for t in prov])
     curve = pa.concat_tables([c.cast(schemas.SUBSET_CURVE.schema) for c in curves])
@@ -336,7 +353,9 @@ def dask_map(client, progress: Callable[[str, int, int], None] | None = None, la
     """A ``map(fn, items, shared)`` that runs each item as one Dask task.
 
     ``shared`` (large arrays every task reads) is scattered to every worker once; results come
-    back in item order, so the caller's result never depends on scheduling."""
+    back in item order, so the caller's result never depends on scheduling. Several threads may
+    call it at once (one per outer fold): ``progress(label, done, added)`` reports tasks added
+    and finished as increments, so concurrent calls share one bar."""
     from distributed import as_completed
 
     def run(fn, items, shared):
@@ -344,17 +363,17 @@ def dask_map(client, progress: Callable[[str, int, int], None] | None = None, la
         if not items:
             return []
         sh = {k: client.scatter(v, broadcast=True, hash=False) for k, v in shared.items()}
-        token = digest([label, fn.__name__, time.time_ns()])[:10]
+        token = digest([label, fn.__name__, time.time_ns(), id(items)])[:10]
         futs = [client.submit(fn, sh, *it, key=f"{label}-{fn.__name__}-{i}-{token}", pure=False,
                               retries=2) for i, it in enumerate(items)]
+        if progress:
+            progress(label, 0, len(futs))
         index = {f.key: i for i, f in enumerate(futs)}
         out: list[Any] = [None] * len(futs)
-        done = 0
         for f in as_completed(futs):
             out[index[f.key]] = f.result()
-            done += 1
             if progress:
-                progress(label, done, len(futs))
+                progress(label, 1, 0)
         return out
 
     return run

@@ -380,17 +380,19 @@ class _LazyCluster:
         return dask_map(self.client, progress=self._progress if self.opts.progress else None,
                         label=stage)
 
-    def _progress(self, label: str, done: int, total: int) -> None:
+    def _progress(self, label: str, done: int, added: int) -> None:
+        """``added`` tasks submitted, ``done`` finished (increments; calls may come from threads)."""
         from tqdm import tqdm
 
         bar = self.bars.get(label)
-        if bar is None or bar.total != total or bar.n > done:
-            if bar is not None:
-                bar.close()
-            bar = self.bars[label] = tqdm(total=total, desc=f"{label:<12}", unit="task",
-                                          leave=True, dynamic_ncols=True, mininterval=0.5,
-                                          file=sys.stderr)
-        bar.update(done - bar.n)
+        if bar is None:
+            bar = self.bars[label] = tqdm(total=0, desc=f"{label:<12}", unit="task", leave=True,
+                                          dynamic_ncols=True, mininterval=0.5, file=sys.stderr)
+        if added:
+            bar.total += added
+            bar.refresh()
+        if done:
+            bar.update(done)
 
     def close_bars(self) -> None:
         for b in self.bars.values():
