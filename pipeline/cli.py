@@ -171,10 +171,27 @@ def _cmd_status(args) -> int:
     except CatalogError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    from .plan import dataset_stage_status, entry_changes
+
     todo = plan.summary()
     print(f"{'stage':<12} {'units':>6} {'cached':>7} {'to run':>7}")
     for name, s in todo.items():
         print(f"{name:<12} {s['units']:>6} {s['cached']:>7} {s['to_compute']:>7}")
+    store = Store(args.store)
+    ch = entry_changes(plan, store)
+    print()
+    if ch["run"] is None:
+        print(f"entries: nothing committed yet: all {len(plan.entries)} are new")
+    else:
+        print(f"entries vs committed run {ch['run']}: {len(ch['new'])} new, {len(ch['changed'])} changed, "
+              f"{len(ch['removed'])} removed")
+        for kind in ("new", "changed", "removed"):
+            for e in ch[kind][:20]:
+                print(f"  {kind:<8} {e}")
+            if len(ch[kind]) > 20:
+                print(f"  {kind:<8} … {len(ch[kind]) - 20} more")
+    for name, state in dataset_stage_status(plan, store, ch).items():
+        print(f"dataset stage {name:<11} {state}")
     return 0
 
 
@@ -188,6 +205,27 @@ def _cmd_query(args) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     print(format_result(cols, rows, args.format))
+    return 0
+
+
+def _cmd_gc(args) -> int:
+    from .runner import StoreLocked, _lock
+    from .store import Store, StoreError
+
+    store = Store(args.store)
+    if not (store.root / "current.json").exists():
+        print(f"error: {store.root} has no committed run; nothing to prune", file=sys.stderr)
+        return 1
+    try:
+        with _lock(store):
+            out = store.gc(args.keep)
+    except (StoreError, StoreLocked, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    for rel in out["removed"]:
+        print(f"removed  {rel}")
+    print(f"{len(out['removed'])} dataset version(s) removed, {out['bytes_freed'] / 2**20:.1f} MiB freed; "
+          f"kept what current.json and the last {args.keep} run(s) name")
     return 0
 
 
@@ -270,6 +308,11 @@ def _parser() -> argparse.ArgumentParser:
     q.add_argument("--format", choices=("table", "csv", "json"), default="table")
     q.add_argument("sql")
     q.set_defaults(func=_cmd_query)
+
+    g = sub.add_parser("gc", help="delete dataset versions no recent run names (keeps the last N runs)")
+    g.add_argument("--store", required=True)
+    g.add_argument("--keep", type=int, default=3, help="runs whose outputs stay readable (default 3)")
+    g.set_defaults(func=_cmd_gc)
 
     rp = sub.add_parser("report", help="write the HTML report of a run (default: the committed one)")
     rp.add_argument("run_id", nargs="?", help="run id (see store/runs/); default: the run that committed")

@@ -26,7 +26,7 @@ from .seeds import unit_rng
 from .store import Store
 
 __all__ = ["Unit", "Plan", "make_plan", "QuarantineRow", "read_user_grasps", "SceneEntry",
-           "scene_entries"]
+           "scene_entries", "entry_changes", "dataset_stage_status"]
 
 
 @dataclass(frozen=True)
@@ -240,3 +240,49 @@ def params_record(plan: Plan) -> dict[str, Any]:
     import json
 
     return {k: json.loads(canonical_json(v)) for k, v in {**plan.params, **plan.dataset_params}.items()}
+
+
+def _committed_manifest(store: Store) -> dict[str, Any] | None:
+    import json
+
+    run = store.current().get("committed_by")
+    if not run:
+        return None
+    try:
+        return json.loads((store.root / "runs" / run / "manifest.json").read_text())
+    except FileNotFoundError:
+        return None
+
+
+def entry_changes(plan: Plan, store: Store) -> dict[str, Any]:
+    """Catalog entries against the committed run's inputs: new, changed (content fingerprint
+    differs) and removed entry ids, sorted; ``run`` is the committed run (None: nothing yet)."""
+    m = _committed_manifest(store)
+    before = {e: i["sha256"] for e, i in (m or {}).get("inputs", {}).items()}
+    now = {e: plan.fingerprints[e] for e in plan.entries}
+    return {"run": m.get("run_id") if m else None,
+            "new": sorted(set(now) - set(before)),
+            "changed": sorted(e for e in set(now) & set(before) if now[e] != before[e]),
+            "removed": sorted(set(before) - set(now))}
+
+
+def dataset_stage_status(plan: Plan, store: Store, changes: dict[str, Any]) -> dict[str, str]:
+    """Would a run redo each dataset stage? Their keys hash the input dataset versions, which
+    are known only after the units are assembled, so this reasons from what feeds them: any
+    unit to compute, any entry added or removed, or params that differ from the committed
+    run's, means "rerun"; otherwise "up to date" (or "not committed" if it never ran)."""
+    import json
+
+    m = _committed_manifest(store) or {}
+    busy = bool(plan.missing) or bool(changes["new"] or changes["removed"] or changes["changed"])
+    out = {}
+    for d in plan.dataset_stages:
+        ran = m.get("dataset_stages", {}).get(d.name)
+        same = json.loads(canonical_json(plan.dataset_params[d.name])) == m.get("params", {}).get(d.name)
+        if ran is None:
+            out[d.name] = "not committed: will run"
+        elif busy or not same:
+            out[d.name] = "rerun (" + ("its inputs change" if busy else "params changed") + ")"
+        else:
+            out[d.name] = "up to date" + (f" (last: {ran['status']})" if ran.get("status") != "ok" else "")
+    return out

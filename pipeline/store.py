@@ -231,6 +231,31 @@ class Store:
     def runs(self) -> list[str]:
         return sorted(p.name for p in (self.root / "runs").glob("*") if (p / "manifest.json").exists())
 
+    def gc(self, keep: int) -> dict[str, Any]:
+        """Delete dataset versions that neither ``current.json`` nor the last ``keep`` runs name.
+
+        Run manifests stay (the run history); the unit cache stays (it is what makes reruns and
+        resumes cheap). Returns what was removed and the bytes freed. Call it under the store
+        lock (``graspforge gc`` does).
+        """
+        if keep < 1:
+            raise ValueError("keep must be at least 1 (the committed run is always kept)")
+        named = {info["path"] for info in self.current().get("datasets", {}).values()}
+        for run in self.runs()[-keep:]:
+            m = json.loads((self.root / "runs" / run / "manifest.json").read_text())
+            named |= {info["path"] for info in m.get("outputs", {}).values()}
+        removed, freed = [], 0
+        for vdir in sorted(self.root.glob("*/v[0-9]*/*")):
+            rel = str(vdir.relative_to(self.root))
+            if not vdir.is_dir() or vdir.name.startswith(_TMP_PREFIX) or rel in named:
+                continue
+            if vdir.parts[-3] in ("cache", "runs"):
+                continue
+            freed += sum(f.stat().st_size for f in vdir.rglob("*") if f.is_file())
+            shutil.rmtree(vdir)
+            removed.append(rel)
+        return {"removed": removed, "bytes_freed": freed, "kept_runs": self.runs()[-keep:]}
+
     def check_writable(self) -> None:
         """Fail early, with the reason, if the store cannot be written."""
         try:

@@ -43,11 +43,18 @@ def test_run_embedded_cluster_then_query_status_describe(tmp_path):
     q = gf("query", "--store", store, "DROP VIEW robustness", check=False)
     assert q.returncode == 1 and "read-only" in q.stderr
 
+    def stage_rows(out):
+        return [line for line in out.split("\n\n")[0].splitlines()[1:]]
+
     s = gf("status", "--catalog", cat, "--store", store)
-    assert all(line.split()[-1] == "0" for line in s.stdout.splitlines()[1:])
+    assert all(line.split()[-1] == "0" for line in stage_rows(s.stdout))
+    assert "0 new, 0 changed, 0 removed" in s.stdout
+    # one object: the regression is skipped (needs 2 objects), and stays so
+    assert "dataset stage pfc_forest  up to date (last: skipped)" in s.stdout
     s = gf("status", "--catalog", cat, "--store", store, "--set", "robustness.profile=dexnet2017")
-    rows = {line.split()[0]: int(line.split()[-1]) for line in s.stdout.splitlines()[1:]}
+    rows = {line.split()[0]: int(line.split()[-1]) for line in stage_rows(s.stdout)}
     assert rows == {"objects": 0, "grasps": 0, "robustness": 1, "patches": 0, "patch_pairs": 1}
+    assert "dataset stage pfc_forest  rerun (its inputs change)" in s.stdout
 
     d = gf("catalog", "describe", cat, "patch_pairs", "--store", store)
     info = json.loads(d.stdout)
@@ -60,3 +67,25 @@ def test_bad_parameter_is_a_clear_error(tmp_path):
     assert p.returncode == 1 and "unknown parameter" in p.stderr and "n_grasps" in p.stderr
     p = gf("run", "--catalog", cat, "--store", tmp_path / "s", "--only", "nope", check=False)
     assert p.returncode == 1 and "unknown stage" in p.stderr
+
+
+def test_gc_keeps_what_recent_runs_name_and_removes_the_rest(tmp_path):
+    cat = write_catalog(tmp_path / "cat", {"061_foam_brick": ycb("061_foam_brick")},
+                        params={"grasps": {"n_grasps": 10}})
+    store = tmp_path / "store"
+    gf("run", "--catalog", cat, "--store", store, "--workers", "1", "--no-report", "--quiet")
+    first = json.loads((store / "current.json").read_text())["datasets"]["robustness"]["path"]
+    gf("run", "--catalog", cat, "--store", store, "--workers", "1", "--no-report", "--quiet",
+       "--set", "robustness.profile=dexnet2017")
+    cur = json.loads((store / "current.json").read_text())["datasets"]
+    assert cur["robustness"]["path"] != first and (store / first).exists()  # old version readable
+    kept = gf("gc", "--store", store, "--keep", "2")
+    assert "0 dataset version(s) removed" in kept.stdout and (store / first).exists()
+    out = gf("gc", "--store", store, "--keep", "1")
+    assert f"removed  {first}" in out.stdout and not (store / first).exists()
+    for info in cur.values():  # everything current.json names survives
+        assert (store / info["path"]).exists()
+    q = gf("query", "--store", store, "--format", "json", "SELECT count(*) AS n FROM robustness")
+    assert json.loads(q.stdout)[0]["n"] > 0
+    bad = gf("gc", "--store", store, "--keep", "0", check=False)
+    assert bad.returncode == 1 and "keep must be at least 1" in bad.stderr

@@ -121,6 +121,15 @@ def test_editing_adding_removing_meshes_recomputes_only_those(tmp_path, cluster2
     m.apply_scale(0.9)
     m.export(banana)
     shutil.copytree(ycb("055_baseball").parent, tmp_path / "cat/meshes/055_baseball")
+    # status names the edit and the addition before anything runs
+    from graspforge.pipeline.catalog import read_catalog
+    from graspforge.pipeline.plan import dataset_stage_status, entry_changes, make_plan
+
+    store = Store(tmp_path / "store")
+    plan = make_plan(read_catalog(cat), store, seed=0)
+    ch = entry_changes(plan, store)
+    assert (ch["new"], ch["changed"], ch["removed"]) == (["055_baseball"], ["011_banana"], [])
+    assert dataset_stage_status(plan, store, ch)["pfc_forest"].startswith("rerun")
     r = run(cat, tmp_path / "store", cluster2)
     assert {k: v["computed"] for k, v in r.manifest["stages"].items()} == {
         "objects": 2, "grasps": 2, "robustness": 2, "patches": 2, "patch_pairs": 2}
@@ -129,6 +138,8 @@ def test_editing_adding_removing_meshes_recomputes_only_those(tmp_path, cluster2
     assert dataset_files(tmp_path / "store") == dataset_files(tmp_path / "clean")
     # remove one: it disappears from the committed version, nothing is recomputed
     shutil.rmtree(tmp_path / "cat/meshes/025_mug")
+    ch = entry_changes(make_plan(read_catalog(cat), store, seed=0), store)
+    assert (ch["new"], ch["changed"], ch["removed"]) == ([], [], ["025_mug"])
     r = run(cat, tmp_path / "store", cluster2)
     assert all(v["computed"] == 0 for v in r.manifest["stages"].values())
     objects = pq.read_table(tmp_path / "store" / r.manifest["outputs"]["objects"]["path"])
