@@ -11,13 +11,41 @@ from typing import Any
 
 from .store import Store
 
-__all__ = ["QueryError", "connect_readonly", "run_query", "format_result"]
+__all__ = ["QueryError", "connect_readonly", "run_query", "format_result", "run_history"]
 
 _ALLOWED = {"SELECT", "EXPLAIN"}
 
 
 class QueryError(ValueError):
     pass
+
+
+def run_history(store: Store):
+    """One row per run manifest in the store (the ``runs`` view): when, what, how long, outcome."""
+    import json
+
+    import pyarrow as pa
+
+    rows = []
+    current = store.current().get("committed_by")
+    for run in store.runs():
+        m = json.loads((store.root / "runs" / run / "manifest.json").read_text())
+        t = m.get("timings", {})
+        rows.append({
+            "run_id": run, "started": m.get("started"), "finished": m.get("finished"),
+            "committed": bool(m.get("committed")), "current": run == current,
+            "catalog": m.get("catalog"), "seed": m.get("seed"),
+            "entries": len(m.get("inputs", {})), "quarantined": len(m.get("quarantine", [])),
+            "units_computed": sum(int(v.get("computed", 0)) for v in m.get("stages", {}).values()),
+            "total_s": t.get("total_s"), "compute_s": t.get("compute_s"),
+            "workers": (m.get("cluster") or {}).get("workers"),
+            "graspforge": (m.get("versions") or {}).get("graspforge")})
+    schema = pa.schema([("run_id", pa.string()), ("started", pa.string()), ("finished", pa.string()),
+                        ("committed", pa.bool_()), ("current", pa.bool_()), ("catalog", pa.string()),
+                        ("seed", pa.int64()), ("entries", pa.int64()), ("quarantined", pa.int64()),
+                        ("units_computed", pa.int64()), ("total_s", pa.float64()),
+                        ("compute_s", pa.float64()), ("workers", pa.int64()), ("graspforge", pa.string())])
+    return pa.Table.from_pylist(rows, schema=schema)
 
 
 def connect_readonly(store: Store):
@@ -36,6 +64,8 @@ def connect_readonly(store: Store):
         glob = path / ("index.parquet" if info["format"] == "zarr" else "*.parquet")
         con.execute(f"CREATE VIEW \"{name}\" AS SELECT * FROM read_parquet('{glob.as_posix()}')")
         dirs.append(str(path) + "/")
+    con.register("runs_arrow", run_history(store))  # in memory: no file access needed
+    con.execute("CREATE VIEW runs AS SELECT * FROM runs_arrow")
     con.execute("SET allowed_directories = " + "[" + ", ".join(f"'{d}'" for d in dirs) + "]")
     con.execute("SET enable_external_access = false")
     con.execute("SET lock_configuration = true")

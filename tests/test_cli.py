@@ -87,5 +87,10 @@ def test_gc_keeps_what_recent_runs_name_and_removes_the_rest(tmp_path):
         assert (store / info["path"]).exists()
     q = gf("query", "--store", store, "--format", "json", "SELECT count(*) AS n FROM robustness")
     assert json.loads(q.stdout)[0]["n"] > 0
+    # the run history is a view too: two runs, the second is current, each with its own timing
+    h = json.loads(gf("query", "--store", store, "--format", "json",
+                      "SELECT run_id, committed, current, entries, total_s FROM runs ORDER BY run_id").stdout)
+    assert [r["current"] for r in h] == [False, True] and all(r["committed"] for r in h)
+    assert all(r["entries"] == 1 and r["total_s"] > 0 for r in h)
     bad = gf("gc", "--store", store, "--keep", "0", check=False)
     assert bad.returncode == 1 and "keep must be at least 1" in bad.stderr
