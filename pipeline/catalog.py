@@ -229,6 +229,16 @@ def _read_masses(path: Path, where: str, problems: list[Problem]) -> dict[str, f
     return masses
 
 
+def _static_prefix(pattern: str) -> str:
+    """The folder part of a glob before its first wildcard (``a/b/*/c`` → ``a/b``)."""
+    parts = []
+    for part in Path(pattern).parts[:-1]:
+        if _glob.has_magic(part):
+            break
+        parts.append(part)
+    return str(Path(*parts)) if parts else "."
+
+
 def _resolve(base: Path, rel: str, root: Path, allow_outside: bool, where: str,
              problems: list[Problem]) -> Path | None:
     p = (base / rel)
@@ -244,26 +254,32 @@ def _mesh_source(name: str, cfg: dict, spec: CatalogSpec, allow_outside: bool) -
     problems = spec.problems
     for k in sorted(set(cfg) - _MESH_KEYS):
         problems.append(Problem(where, f"unknown key {k!r} (known: {', '.join(sorted(_MESH_KEYS))})"))
+    n_before = len(problems)  # every problem of the source is reported, not only the first
     units = cfg.get("units")
-    if units not in UNITS:
+    if not isinstance(units, str) or units not in UNITS:
         problems.append(Problem(where, f"units must be one of {', '.join(UNITS)}; got {units!r}"))
-        return
     scale = cfg.get("scale", 1.0)
-    if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not scale > 0:
-        problems.append(Problem(where, f"scale must be a positive number; got {scale!r}"))
-        return
+    if (not isinstance(scale, (int, float)) or isinstance(scale, bool)
+            or not (np.isfinite(scale) and scale > 0)):
+        problems.append(Problem(where, f"scale must be a positive finite number; got {scale!r}"
+                                       + (" (a string: drop the quotes)" if isinstance(scale, str) else "")))
+    if not isinstance(cfg.get("sample_grasps", True), bool):
+        problems.append(Problem(where, f"sample_grasps must be true or false; got {cfg['sample_grasps']!r}"))
     pattern = cfg.get("glob")
     if not isinstance(pattern, str) or not pattern:
         problems.append(Problem(where, "glob is required (a pattern relative to the catalog root)"))
-        return
-    if Path(pattern).is_absolute() and not allow_outside:
+    elif Path(pattern).is_absolute() and not allow_outside:
         problems.append(Problem(where, f"glob {pattern!r} is absolute: make it relative to the root"))
-        return
+    elif not allow_outside and not _inside(spec.root / _static_prefix(pattern), spec.root):
+        # refused before globbing: "../../**" would otherwise walk the whole file system
+        problems.append(Problem(where, f"glob {pattern!r} leaves the catalog root {spec.root} "
+                                       "(set allow_outside_root: true if that is intended)"))
     template = cfg.get("id", "{stem}")
-    fields = set(re.findall(r"{(\w*)}", template))
+    fields = set(re.findall(r"{(\w*)}", template)) if isinstance(template, str) else set()
     if not fields or fields - _ID_FIELDS:
         problems.append(Problem(where, f"id template {template!r} may use only "
                                        + ", ".join("{%s}" % f for f in sorted(_ID_FIELDS))))
+    if len(problems) > n_before:
         return
     masses: dict[str, float] = {}
     if "masses" in cfg:
@@ -372,7 +388,11 @@ def _capture_source(name: str, cfg: dict, spec: CatalogSpec, allow_outside: bool
             problems.append(Problem(where, "intrinsics needs numbers fx, fy, cx, cy"))
             return
     if "depth_units_per_meter" in cfg:
-        capture["depth_units_per_meter"] = float(cfg["depth_units_per_meter"])
+        dupm = cfg["depth_units_per_meter"]
+        if isinstance(dupm, bool) or not isinstance(dupm, (int, float)) or not (np.isfinite(dupm) and dupm > 0):
+            problems.append(Problem(where, f"depth_units_per_meter must be a positive number; got {dupm!r}"))
+            return
+        capture["depth_units_per_meter"] = float(dupm)
     if fmt == "npz":
         units = cfg.get("depth_units")
         if units is not None and units != "m":
@@ -384,8 +404,11 @@ def _capture_source(name: str, cfg: dict, spec: CatalogSpec, allow_outside: bool
     else:
         capture["invalid"] = cfg.get("invalid", "zero")
     if "cam_to_base" in cfg:
-        t = np.asarray(cfg["cam_to_base"], dtype=float).reshape(-1)
-        if t.size != 16:
+        try:
+            t = np.asarray(cfg["cam_to_base"], dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            t = np.zeros(0)
+        if t.size != 16 or not np.isfinite(t).all():
             problems.append(Problem(where, "cam_to_base is 16 numbers (a row-major 4x4 transform)"))
             return
         capture["cam_to_base"] = tuple(map(float, t))
@@ -458,23 +481,46 @@ _SOURCE_KINDS = {"meshes": _mesh_source, "grasps": _grasp_source, "captures": _c
                  "rendered_scenes": _scene_source}
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """``safe_load`` that refuses duplicate keys: YAML keeps the last silently, so a source
+    pasted twice under one name would lose the first without a word."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"duplicate key {key!r}", key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
 def _parse(path: Path) -> CatalogSpec:
     path = Path(path)
     problems: list[Problem] = []
     try:
-        raw = yaml.safe_load(path.read_text())
+        raw = yaml.load(path.read_text(), Loader=_UniqueKeyLoader)
     except OSError as exc:
         raise CatalogError([Problem(str(path), f"cannot read catalog: {exc.strerror}")]) from None
     except yaml.YAMLError as exc:
         raise CatalogError([Problem(str(path), f"not valid YAML: {exc}")]) from None
+    except UnicodeDecodeError as exc:
+        raise CatalogError([Problem(str(path), f"not a text file: {exc}")]) from None
     if not isinstance(raw, dict):
         raise CatalogError([Problem(str(path), "a catalog is a YAML mapping with a 'sources' key")])
     for k in sorted(set(raw) - _TOP_KEYS):
         problems.append(Problem(str(path.name), f"unknown top-level key {k!r}"))
     base = path.parent.resolve()
+    if not isinstance(raw.get("root", "."), str):
+        problems.append(Problem("root", f"root must be a path (a string); got {raw['root']!r}"))
     root = (base / str(raw.get("root", "."))).resolve()
     spec = CatalogSpec(path=path.resolve(), root=root, raw=raw, problems=problems)
-    allow_outside = bool(raw.get("allow_outside_root", False))
+    allow_outside = raw.get("allow_outside_root", False)
+    if not isinstance(allow_outside, bool):
+        # bool("no") is True: a string here must not open the root
+        problems.append(Problem("allow_outside_root", f"must be true or false; got {allow_outside!r}"))
+        allow_outside = False
     if not root.is_dir():
         problems.append(Problem("root", f"{root} is not a folder"))
         return spec
@@ -542,11 +588,35 @@ def _parse(path: Path) -> CatalogSpec:
 def validate_catalog(path: str | Path) -> CatalogSpec:
     """Parse and check a catalog without raising for its problems (``spec.problems``)."""
     try:
-        return _parse(Path(path))
+        spec = _parse(Path(path))
     except CatalogError as exc:
         spec = CatalogSpec(path=Path(path), root=Path(path).parent, raw={})
         spec.problems = exc.problems
         return spec
+    spec.problems += _param_problems(spec)
+    return spec
+
+
+def _param_problems(spec: CatalogSpec) -> list[Problem]:
+    """Build every stage's params from the catalog's overrides, as a run would (a string
+    where a number belongs, a negative count, an unknown name)."""
+    from .dataset_stages import build_dataset_params, dataset_stages
+    from .registry import build_params, stages
+
+    table, ds = stages(), dataset_stages()
+    problems = []
+    for name, overrides in (spec.params or {}).items():
+        try:
+            if name in table:
+                build_params(table[name], overrides, spec.gripper)
+            elif name in ds:
+                build_dataset_params(ds[name], overrides)
+            else:
+                problems.append(Problem(f"params.{name}", "no stage of that name; stages are "
+                                        + ", ".join([*table, *ds])))
+        except (TypeError, ValueError) as exc:
+            problems.append(Problem(f"params.{name}", str(exc).removeprefix(f"params.{name}: ")))
+    return problems
 
 
 def read_catalog(path: str | Path) -> CatalogSpec:
@@ -613,12 +683,58 @@ class Catalog:
                        f"known: {', '.join(self.list()) or 'nothing (no store or catalog given)'}")
 
     def load(self, name: str, filters: Any = None, columns: list[str] | None = None,
-             as_pandas: bool = False):
-        """Load a committed dataset (pyarrow Table, or a zarr group for array datasets) or the
-        entry table of a source. ``filters`` uses pyarrow's DNF form, e.g.
-        ``[("object_id", "=", "011_banana")]``."""
+             as_pandas: bool = False, as_xarray: bool = False):
+        """Load a committed dataset or the entry table of a catalog source.
+
+        Parameters
+        ----------
+        name : str
+            A committed dataset (see :meth:`list`) or a source of the catalog.
+        filters : list, optional
+            Row filters in pyarrow's DNF form, e.g. ``[("object_id", "=", "011_banana")]``.
+            For array datasets they apply to the index table only: the default dict keeps
+            the whole Zarr group, whose rows then no longer match the index; with
+            ``as_xarray=True`` the arrays are cut to the same rows.
+        columns : list of str, optional
+            Columns to read (tables), or index columns to keep as coordinates
+            (``as_xarray=True``; the first, id column is always kept).
+        as_pandas : bool, default False
+            Return a ``pandas.DataFrame`` instead of a ``pyarrow.Table`` (tables only).
+        as_xarray : bool, default False
+            Return an array dataset (format ``"zarr"``: ``patches``, ``replicas``,
+            ``frames``) as an ``xarray.Dataset``; see :meth:`load_xarray`. Needs xarray
+            (``pip install -e ".[notebooks]"``).
+
+        Returns
+        -------
+        pyarrow.Table, pandas.DataFrame, dict, xarray.Dataset or object
+            A table (``as_pandas`` gives a DataFrame); for array datasets by default a dict
+            ``{"index": pyarrow.Table, "arrays": zarr.Group}``; for model artifacts the
+            loaded model.
+
+        Raises
+        ------
+        KeyError
+            If ``name`` is neither a committed dataset nor a catalog source.
+        ValueError
+            If ``as_pandas`` and ``as_xarray`` are both set, or ``as_xarray`` is asked of a
+            dataset that holds no arrays.
+        ImportError
+            If ``as_xarray`` is set and xarray is not installed.
+
+        Examples
+        --------
+        >>> cat = Catalog("catalog/sample.yaml", store="store")                  # doctest: +SKIP
+        >>> cat.load("robustness", filters=[("object_id", "=", "011_banana")])  # doctest: +SKIP
+        >>> cat.load("replicas", as_xarray=True)["values"].dims                 # doctest: +SKIP
+        ('candidate', 'B', 'D')
+        """
         import pyarrow as pa
 
+        if as_pandas and as_xarray:
+            raise ValueError("as_pandas and as_xarray are exclusive; pick one")
+        if as_xarray:
+            return self.load_xarray(name, filters=filters, columns=columns)
         ds = self._datasets()
         if name in ds:
             table = self.store.read_dataset(name, ds[name], filters=filters, columns=columns)
@@ -629,6 +745,160 @@ class Catalog:
             return table.to_pandas() if as_pandas else table
         raise KeyError(f"{name!r} is neither a committed dataset nor a catalog source; "
                        f"known: {', '.join(self.list())}")
+
+    def load_xarray(self, name: str, filters: Any = None, columns: list[str] | None = None):
+        """Load an array dataset (format ``"zarr"``) as an ``xarray.Dataset``.
+
+        The rows of the index table become the first dimension, named after its first (id)
+        column without ``_id`` (``grasp`` for ``patches``, ``candidate`` for ``replicas``,
+        ``frame`` for ``frames``); every index column is a coordinate along it (the id column
+        indexed, so ``ds.sel(candidate_id=...)`` works). The trailing dimensions take the
+        names of the schema's array specs (``B``, ``D``, ``H``, ``W``); a fixed-size axis is
+        ``axis<i>`` (``<array>_axis<i>`` where two arrays disagree on its size). The
+        replicas' ``D`` axis carries the descriptor names (registry order) and ``B`` the
+        replica numbers. Fixed-size list columns (``K``, ``cam_to_base``, ``layout``)
+        become 2-D coordinates ``(<dim>, <column>_dim)`` with NaN for nulls; variable lists
+        are object arrays.
+
+        Parameters
+        ----------
+        name : str
+            A committed array dataset: ``patches``, ``replicas`` or ``frames``.
+        filters : list, optional
+            pyarrow DNF filters on the index table; the arrays are cut to the same rows.
+        columns : list of str, optional
+            Index columns to keep as coordinates (default all; the id column always).
+
+        Returns
+        -------
+        xarray.Dataset
+            Values read into memory (numpy), one data variable per Zarr array.
+
+        Raises
+        ------
+        ImportError
+            If xarray is not installed.
+        KeyError
+            If ``name`` is not a committed dataset.
+        ValueError
+            If the dataset holds no arrays, or (``frames``) the selected frames differ in
+            size, so they cannot share ``H`` and ``W``; select frames of one size with
+            ``filters``, e.g. ``[("width", "=", 640)]``.
+
+        Examples
+        --------
+        >>> cat = Catalog(store="store")                                        # doctest: +SKIP
+        >>> reps = cat.load_xarray("replicas")                                  # doctest: +SKIP
+        >>> reps["values"].std("B").mean("candidate").to_series()               # doctest: +SKIP
+        """
+        try:
+            import xarray as xr
+        except ImportError as exc:  # pragma: no cover - depends on the environment
+            raise ImportError('Catalog.load(..., as_xarray=True) needs xarray: '
+                              'pip install -e ".[notebooks]" (or pip install xarray)') from exc
+        import pyarrow as pa
+        import pyarrow.compute as pc
+        import pyarrow.parquet as pq
+
+        from graspforge.schemas import DATASETS
+
+        ds = self._datasets()
+        if name not in ds:
+            raise KeyError(f"{name!r} is not a committed dataset; known: {', '.join(ds) or 'none'}")
+        info = ds[name]
+        if info.get("format") != "zarr":
+            raise ValueError(f"{name!r} is a {info.get('format')} dataset, not an array (zarr) "
+                             f"dataset; load it with Catalog.load({name!r}, as_pandas=True)")
+        raw = self.store.read_dataset(name, info)
+        index, group = raw["index"], raw["arrays"]
+        index = index.append_column("__row", pa.array(np.arange(index.num_rows, dtype=np.int64)))
+        if filters:
+            index = index.filter(pq.filters_to_expression(filters))
+        rows = index.column("__row").to_numpy()
+        index = index.drop_columns(["__row"])
+        id_col = index.column_names[0]
+        dim = id_col[:-3] if id_col.endswith("_id") else "row"
+        keep = [c for c in index.column_names if columns is None or c in columns or c == id_col]
+
+        spec = DATASETS.get(name)
+        specs = {a.name: a for a in spec.arrays} if spec is not None else {}
+        grouped = name == "frames" or not any(True for _ in group.array_keys())
+        if grouped:  # one group per entry (frames of any size): stack those selected
+            ids = index.column(id_col).to_pylist()
+            arrays: dict[str, np.ndarray] = {}
+            names = sorted({k for i in ids for k in group[i].array_keys()}) if ids else sorted(specs)
+            for a in names:
+                parts = [np.asarray(group[i][a][...]) for i in ids]
+                shapes = {p.shape for p in parts}
+                if len(shapes) > 1:
+                    raise ValueError(f"{name}: the selected entries' {a!r} arrays differ in shape "
+                                     f"({sorted(shapes)}); select entries of one size with filters, "
+                                     f"e.g. [('width', '=', 640)]")
+                trailing = len(specs[a].shape) if a in specs else 0
+                arrays[a] = (np.stack(parts) if parts
+                             else np.empty((0,) + (0,) * trailing, dtype=specs[a].dtype if a in specs else None))
+        else:
+            arrays = {}
+            for a in sorted(group.array_keys()):
+                z = group[a]
+                full = rows.size == z.shape[0] and np.array_equal(rows, np.arange(z.shape[0]))
+                arrays[a] = np.asarray(z[...] if full else z.get_orthogonal_selection((rows,)))
+        for a in [a for a in arrays if a in index.column_names]:  # a stored copy of an index column
+            if not np.array_equal(arrays[a], index.column(a).to_numpy(zero_copy_only=False)):
+                raise ValueError(f"{name}: the Zarr array {a!r} disagrees with the index table's "
+                                 f"column: the arrays are not aligned with the index")
+            del arrays[a]  # it is the coordinate
+        if not arrays:
+            raise ValueError(f"{name!r} holds no arrays")
+
+        sizes: dict[str, int] = {}
+        data_vars = {}
+        for a, arr in arrays.items():
+            shape = specs[a].shape if a in specs else tuple(arr.shape[1:])
+            dims = [dim]
+            for i, (s, n) in enumerate(zip(shape, arr.shape[1:]), start=1):
+                d = s if isinstance(s, str) else f"axis{i}"
+                if d in sizes and sizes[d] != n:
+                    d = f"{a}_{d}"
+                sizes[d] = n
+                dims.append(d)
+            attrs = {"description": specs[a].description} if a in specs else {}
+            data_vars[a] = (tuple(dims), arr, attrs)
+
+        coords: dict[str, Any] = {}
+        for c in keep:
+            col = index.column(c).combine_chunks() if index.num_rows else pa.array([], index.schema.field(c).type)
+            typ = col.type
+            if pa.types.is_fixed_size_list(typ) and (pa.types.is_floating(typ.value_type)
+                                                      or pa.types.is_integer(typ.value_type)):
+                out = np.full((len(col), typ.list_size), np.nan)
+                valid = col.is_valid().to_numpy(zero_copy_only=False)
+                if valid.any():
+                    flat = pc.list_flatten(col.filter(col.is_valid())).to_numpy(zero_copy_only=False)
+                    out[valid] = flat.reshape(-1, typ.list_size)
+                coords[c] = ((dim, f"{c}_dim"), out)
+            elif pa.types.is_list(typ) or pa.types.is_large_list(typ) or pa.types.is_fixed_size_list(typ):
+                obj = np.empty(len(col), dtype=object)
+                obj[:] = col.to_pylist()
+                coords[c] = (dim, obj)
+            else:
+                coords[c] = (dim, col.to_numpy(zero_copy_only=False))
+        if name == "replicas" and "D" in sizes:
+            from graspforge.schemas.descriptors import names as descriptor_names
+
+            dn = list(descriptor_names())
+            if len(dn) == sizes["D"]:
+                coords["D"] = ("D", np.array(dn, dtype=object))
+        if "B" in sizes:
+            coords["B"] = ("B", np.arange(sizes["B"]))
+
+        out = xr.Dataset(data_vars, coords=coords,
+                         attrs={"dataset": name, "version": str(info.get("version", "")),
+                                "path": str(info.get("path", "")), "row_dim": dim,
+                                "description": spec.description if spec is not None else ""})
+        if len(np.unique(coords[id_col][1])) == len(coords[id_col][1]):
+            out = out.set_xindex(id_col)
+        return out
 
     def __repr__(self) -> str:  # pragma: no cover - convenience
         return f"Catalog({json.dumps(self.list())})"

@@ -165,6 +165,10 @@ def _objects(ctx: UnitContext) -> UnitOutput:
 
     e = ctx.entry
     try:
+        size_mb = Path(e.path).stat().st_size / 2**20
+        if size_mb > ctx.params.max_file_mb:  # refused unread: a multi-GB file costs nothing
+            raise BadInput(f"{e.rel_path} is {size_mb:.0f} MiB, more than objects.max_file_mb="
+                           f"{ctx.params.max_file_mb:g}: decimate the mesh or raise the limit")
         data = Path(e.path).read_bytes()
     except OSError as exc:
         raise BadInput(f"cannot read {e.rel_path}: {exc.strerror}") from None
