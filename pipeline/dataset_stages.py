@@ -429,7 +429,7 @@ def run_dataset_stages(stages: list[DatasetStage], params: dict[str, Any], seed:
         key = stage_key(st, params[st.name], seed, present)
         version = key[:20]
         marker = store.unit_marker(st.name, key)
-        if marker is not None and all((store.root / info["path"]).exists()
+        if marker is not None and all(store.has_version(info["path"])
                                       for info in marker.get("outputs", {}).values()):
             outputs.update(marker["outputs"])
             available.update(marker["outputs"])
@@ -460,9 +460,9 @@ def run_dataset_stages(stages: list[DatasetStage], params: dict[str, Any], seed:
             made[name] = store.commit_table(name, spec.major, version, [table], spec.schema)
             made[name]["schema_version"] = spec.version
         for name, write in out.artifacts.items():
-            final = store._write_version(name, 1, version, write)
-            made[name] = {"path": str(final.relative_to(store.root)), "version": version,
-                          "format": "forest", "files": sorted(p.name for p in final.iterdir()),
+            art = store.commit_artifact(name, 1, version, write)
+            made[name] = {"path": art["path"], "version": version,
+                          "format": "forest", "files": art["files"],
                           "rows": 0, "schema_version": "artifact/1"}
         seconds = time.perf_counter() - t0
         store.write_unit(st.name, key, {"status": "ok", "outputs": made, "info": out.info,

@@ -243,13 +243,11 @@ def params_record(plan: Plan) -> dict[str, Any]:
 
 
 def _committed_manifest(store: Store) -> dict[str, Any] | None:
-    import json
-
     run = store.current().get("committed_by")
     if not run:
         return None
     try:
-        return json.loads((store.root / "runs" / run / "manifest.json").read_text())
+        return store.read_json(f"runs/{run}/manifest.json")
     except FileNotFoundError:
         return None
 

@@ -4,6 +4,10 @@ Every committed Parquet dataset is a view named after it (array datasets expose 
 index). The connection can read only the committed dataset folders (``allowed_directories``
 with external access off and the configuration locked) and only SELECT-like statements are
 accepted, so a query can neither write files nor read anything else on the machine.
+
+On an object store (``s3://…``) DuckDB gets no filesystem at all: each committed dataset is a
+``pyarrow.dataset`` over the store's fsspec filesystem, registered as an Arrow view (a
+replacement scan, which works with external access off), and ``allowed_directories`` is empty.
 """
 from __future__ import annotations
 
@@ -22,14 +26,12 @@ class QueryError(ValueError):
 
 def run_history(store: Store):
     """One row per run manifest in the store (the ``runs`` view): when, what, how long, outcome."""
-    import json
-
     import pyarrow as pa
 
     rows = []
     current = store.current().get("committed_by")
     for run in store.runs():
-        m = json.loads((store.root / "runs" / run / "manifest.json").read_text())
+        m = store.read_json(f"runs/{run}/manifest.json")
         t = m.get("timings", {})
         rows.append({
             "run_id": run, "started": m.get("started"), "finished": m.get("finished"),
@@ -60,6 +62,9 @@ def connect_readonly(store: Store):
     for name, info in sorted(current["datasets"].items()):
         if info["format"] not in ("parquet", "zarr"):
             continue  # model artifacts are not tables
+        if not store.is_local:  # Arrow objects: DuckDB itself opens no file and no URL
+            con.register(name, store.parquet_dataset(info))
+            continue
         path = store.root / info["path"]
         glob = path / ("index.parquet" if info["format"] == "zarr" else "*.parquet")
         con.execute(f"CREATE VIEW \"{name}\" AS SELECT * FROM read_parquet('{glob.as_posix()}')")

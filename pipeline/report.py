@@ -267,7 +267,7 @@ def _resolve_run(store: Store, run_id: str | None) -> str:
     if run_id is None:
         run_id = store.current().get("committed_by")
         if not run_id:
-            raise ReportError(f"no run has committed {store.root / 'current.json'}; pass a run id "
+            raise ReportError(f"no run has committed {store.url('current.json')}; pass a run id "
                               f"(available runs: {listing})")
     if run_id not in runs:
         raise ReportError(f"unknown run {run_id!r} in the store {store.root}; available runs: {listing}")
@@ -976,12 +976,14 @@ def build_report(store_root: str | Path, run_id: str | None = None, out: str | P
     """
     store = Store(store_root)
     run_id = _resolve_run(store, run_id)
-    mpath = store.root / "runs" / run_id / "manifest.json"
+    mpath = store.url(f"runs/{run_id}/manifest.json")
     try:
-        manifest = json.loads(mpath.read_text())
+        manifest = store.read_json(f"runs/{run_id}/manifest.json")
     except (OSError, ValueError) as exc:
         raise ReportError(f"cannot read the manifest {mpath}: {exc}") from None
     page = _page(_Run(store, run_id, manifest))
+    if out is None and not store.is_local:  # one PUT beside the manifest; its URL is returned
+        return store.write_bytes(f"runs/{run_id}/report.html", page.encode("utf-8"))
     path = Path(out).expanduser().resolve() if out is not None else store.root / "runs" / run_id / "report.html"
     atomic_write_bytes(path, page.encode("utf-8"))
     return path
