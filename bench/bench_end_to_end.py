@@ -3,9 +3,12 @@
 ``--half mesh`` (default): all 52 YCB scans at 200 grasps each through objects → patch_pairs;
 prints labelled patch pairs per second. ``--half scenes``: ``--scenes`` bin scenes rendered from
 the YCB scans through frames → candidates → descriptors → replicas → candidate_labels; prints
-frames per second and the per-stage unit times. Both print, per worker count, the wall time,
-the time from cluster up to the last task, peak resident memory per worker, and the 2-worker
-speed-up (ratio of the two compute times measured in this process).
+frames per second and the per-stage unit times. ``--half procedural``: the 1000 procedural
+shapes of ``../shared/data/meshes/procedural`` (use ``--grasps 20``) through the mesh half;
+prints labelled patch pairs and robustness rows per second and per core. All print, per
+worker count, the wall time, its plan / cluster start / compute (cluster up to the last task) /
+commit parts, peak resident memory per worker, and the 2-worker speed-up (ratios of the
+compute and wall times measured in this process).
 
     python bench/bench_end_to_end.py [--half mesh|scenes|procedural] [--grasps 200] [--scenes 24] [--repeats 1]
 """
@@ -27,13 +30,15 @@ YCB = REPO.parent / "shared" / "data" / "meshes" / "ycb"
 PROCEDURAL = REPO.parent / "shared" / "data" / "meshes" / "procedural"
 
 
-def make_procedural_catalog(folder: Path, grasps: int) -> Path:
-    """The 1000 procedural shapes (unitless: their URDFs scale them by 0.015)."""
-    cat = {"root": str(PROCEDURAL),
+def make_procedural_catalog(folder: Path, grasps: int, root: Path = PROCEDURAL,
+                            name: str = "procedural.yaml") -> Path:
+    """The 1000 procedural shapes (unitless: their URDFs scale them by 0.015); ``root`` is a
+    folder laid out like ``../shared/data/meshes/procedural`` (``random_urdfs/<n>/<n>.obj``)."""
+    cat = {"root": str(root),
            "sources": {"procedural": {"kind": "meshes", "glob": "random_urdfs/*/*.obj", "units": "m",
                                       "scale": 0.015, "id": "{stem}"}},
            "params": {"grasps": {"n_grasps": grasps}, "robustness": {"profile": "dexnet2017"}}}
-    path = folder / "procedural.yaml"
+    path = folder / name
     path.write_text(yaml.safe_dump(cat))
     return path
 
@@ -70,9 +75,10 @@ def main() -> int:
     try:
         cat = (make_procedural_catalog(tmp, args.grasps) if args.half == "procedural"
                else make_catalog(tmp, args.grasps, args.scenes if scene_half else 0))
-        results = {}
+        results, walls = {}, {}
         for workers in (1, 2):
             compute, wall, rows, mem = [], [], 0, []
+            commits, plans, ups = [], [], []
             for r in range(args.repeats):
                 store = tmp / f"store-{workers}-{r}"
                 res = run_pipeline(cat, store, RunOptions(workers=workers, progress=False, dashboard=False,
@@ -81,22 +87,33 @@ def main() -> int:
                 compute.append(m["timings"]["compute_s"])
                 wall.append(m["timings"]["total_s"])
                 rows = m["outputs"]["frames" if scene_half else "patch_pairs"]["rows"]
+                rob = 0 if scene_half else m["outputs"]["robustness"]["rows"]
                 unit_s = {k: v["unit_seconds_median"] for k, v in m["stages"].items()}
                 mem = m["cluster"].get("peak_rss_mib", [])
                 n_obj = m["outputs"]["objects"]["rows"]
-                commit = m["timings"]["commit_s"]
+                commits.append(m["timings"]["commit_s"])
+                plans.append(m["timings"]["plan_s"])
+                ups.append(m["timings"]["execute_s"] - m["timings"]["compute_s"])
                 n_q = len(m["quarantine"])
                 shutil.rmtree(store)
             results[workers] = statistics.median(compute)
+            walls[workers] = statistics.median(wall)
+            c = results[workers]
+            commit, plan_s, up = (statistics.median(x) for x in (commits, plans, ups))
             what = "frames (rendered scenes)" if scene_half else "labelled patch pairs"
-            print(f"workers={workers}: {n_obj} objects ({n_q} quarantined), {rows} {what}; "
-                  f"wall {statistics.median(wall):.1f} s, compute {results[workers]:.1f} s "
-                  f"-> {rows / results[workers]:,.{2 if scene_half else 0}f} /s "
-                  f"({rows / results[workers] / workers:,.{2 if scene_half else 0}f} /s/worker); "
-                  f"peak RSS per worker {', '.join(f'{x:.0f}' for x in mem)} MiB; commit {commit:.1f} s")
+            nd = 2 if scene_half else 0
+            print(f"workers={workers}: {n_obj} objects ({n_q} quarantined), {rows} {what}"
+                  + ("" if scene_half else f", {rob} robustness rows") + "; "
+                  f"wall {walls[workers]:.1f} s (plan {plan_s:.1f}, cluster start {up:.1f}, "
+                  f"compute {c:.1f}, commit {commit:.1f}) "
+                  f"-> {rows / c:,.{nd}f} /s ({rows / c / workers:,.{nd}f} /s/core)"
+                  + ("" if scene_half else f"; robustness rows {rob / c:,.0f} /s ({rob / c / workers:,.0f} /s/core)")
+                  + f"; peak RSS per worker {', '.join(f'{x:.0f}' for x in mem)} MiB", flush=True)
             if scene_half:
                 print("  median unit seconds: " + ", ".join(f"{k} {v:.3f}" for k, v in unit_s.items()))
-        print(f"2-worker speed-up (compute time 1 worker / 2 workers): {results[1] / results[2]:.2f}x")
+        print(f"2-worker speed-up: compute {results[1] / results[2]:.2f}x, wall {walls[1] / walls[2]:.2f}x "
+              f"(1 worker / 2 workers, medians of {args.repeats} repeat(s); /core = per worker process, "
+              "one thread each)")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return 0

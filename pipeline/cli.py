@@ -1,7 +1,9 @@
 """The ``graspforge`` command.
 
 Exit codes: 0 success; 1 the run or query failed (the message says why); 2 bad usage or an
-invalid catalog; 3 ``--strict`` and some entries were quarantined (nothing committed).
+invalid catalog; 3 ``--strict`` and some entries were quarantined (nothing committed); 4 another
+run holds the store's lock (nothing was done). ``run --summary-json F`` writes the outcome as
+JSON for alerting, whatever the exit code.
 """
 from __future__ import annotations
 
@@ -94,7 +96,7 @@ def _summary(store_root: str, result) -> str:
     if done:
         lines.append("  models       " + ", ".join(f"{k} {v}" for k, v in done.items()))
     lines.append(f"  wall time    {result.manifest['timings']['total_s']:.1f} s")
-    lines.append(f"  store        {store.root}")
+    lines.append(f"  store        {store.location}")
     lines.append(f"  manifest     {result.manifest_path}")
     lines.append(f"  query        graspforge query --store {store_root} "
                  "\"SELECT object_id, count(*) AS n, avg(pfc) AS pfc FROM robustness GROUP BY 1 ORDER BY 3 DESC\"")
@@ -120,10 +122,32 @@ def _model_lines(store, cur: dict, manifest: dict) -> list[str]:
     return lines
 
 
+def _write_summary(path: str | None, status: str, code: int, error: str | None, result=None) -> None:
+    """The machine-readable run summary for alerting, written atomically after every run."""
+    if not path:
+        return
+    from .store import atomic_write_bytes
+
+    doc: dict[str, Any] = {"status": status, "exit_code": code, "error": error, "run_id": None,
+                           "committed": False, "quarantined": None, "stages": {}, "outputs": {},
+                           "manifest": None}
+    if result is not None:
+        doc.update({"run_id": result.run_id, "committed": result.committed,
+                    "quarantined": len(result.quarantined), "stages": result.manifest["stages"],
+                    "outputs": {k: v["rows"] for k, v in result.manifest["outputs"].items()},
+                    "manifest": str(result.manifest_path)})
+    atomic_write_bytes(Path(path).expanduser().resolve(), json.dumps(doc, indent=1).encode())
+
+
 def _cmd_run(args) -> int:
     from .catalog import CatalogError
     from .runner import RunOptions, StoreLocked, StrictFailure, run_pipeline
     from .store import StoreError
+
+    def fail(status: str, code: int, message: str) -> int:
+        print(f"error: {message}", file=sys.stderr)
+        _write_summary(args.summary_json, status, code, message.splitlines()[0])
+        return code
 
     try:
         overrides = _overrides(args)
@@ -133,15 +157,24 @@ def _cmd_run(args) -> int:
                           strict=args.strict, progress=not args.quiet)
         result = run_pipeline(args.catalog, args.store, opts)
     except CatalogError as exc:
-        print(f"error: {exc}\nFix the catalog (check it with `graspforge catalog validate {args.catalog}`).",
-              file=sys.stderr)
-        return 2
+        return fail("invalid_catalog", 2, f"{exc}\nFix the catalog (check it with "
+                    f"`graspforge catalog validate {args.catalog}`).")
     except StrictFailure as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 3
-    except (StoreError, StoreLocked, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+        return fail("strict_quarantine", 3, str(exc))
+    except StoreLocked as exc:  # another run is active: a scheduler tells this from a failure
+        return fail("locked", 4, str(exc))
+    except (StoreError, ValueError) as exc:
+        return fail("failed", 1, str(exc))
+    except OSError as exc:  # not the store's (run_pipeline translates those): an input, the network
+        return fail("failed", 1, f"{exc}. Finished units are cached: fix the cause and rerun.")
+    except Exception as exc:
+        if type(exc).__name__ != "KilledWorker":
+            _write_summary(args.summary_json, "crashed", 1, f"{type(exc).__name__}: {exc}")
+            raise
+        # a task whose workers died allowed-failures times (out of memory, killed): not a bug in
+        # the data; what finished is cached, and nothing of this run was committed
+        return fail("failed", 1, f"{exc}. Check the workers' memory and logs, then rerun: finished "
+                    "units are cached and nothing of this run was committed.")
     print(_summary(args.store, result))
     if not args.no_report:
         from .report import build_report
@@ -151,12 +184,7 @@ def _cmd_run(args) -> int:
         except Exception as exc:  # the run is committed; a report failure must not hide that
             print(f"warning: the report could not be written ({exc}); "
                   f"retry with `graspforge report --store {args.store}`", file=sys.stderr)
-    if args.summary_json:
-        Path(args.summary_json).write_text(json.dumps({
-            "run_id": result.run_id, "committed": result.committed,
-            "quarantined": len(result.quarantined), "stages": result.manifest["stages"],
-            "outputs": {k: v["rows"] for k, v in result.manifest["outputs"].items()},
-            "manifest": str(result.manifest_path)}, indent=1))
+    _write_summary(args.summary_json, "ok", 0, None, result)
     return 0
 
 
@@ -213,8 +241,8 @@ def _cmd_gc(args) -> int:
     from .store import Store, StoreError
 
     store = Store(args.store)
-    if not (store.root / "current.json").exists():
-        print(f"error: {store.root} has no committed run; nothing to prune", file=sys.stderr)
+    if not store.exists("current.json"):
+        print(f"error: {store.location} has no committed run; nothing to prune", file=sys.stderr)
         return 1
     try:
         with _lock(store):
@@ -291,7 +319,8 @@ def _parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run the pipeline")
     common(r)
     r.add_argument("--workers", type=int, help="LocalCluster worker processes (default: cores)")
-    r.add_argument("--scheduler", help="use an existing Dask scheduler, e.g. tcp://host:8786")
+    r.add_argument("--scheduler", help="use an existing Dask scheduler: an address (tcp://host:8786) "
+                   "or a scheduler file (dask scheduler --scheduler-file F)")
     r.add_argument("--batch-size", type=int, help="entries per task (default: auto)")
     r.add_argument("--strict", action="store_true", help="fail (exit 3) if any entry is quarantined")
     r.add_argument("--quiet", action="store_true", help="no progress bars")

@@ -43,6 +43,64 @@ class StoreLocked(RuntimeError):
     """Another run holds the store."""
 
 
+def _is_store_error(store: Store, exc: OSError) -> bool:
+    """An OSError about the store (a full disk, permissions, foreign content), not a dropped
+    connection (``OSError`` too) or an unreadable input file outside the store."""
+    if isinstance(exc, (ConnectionError, TimeoutError)) or exc.errno is None:
+        return False
+    names = [n for n in (exc.filename, exc.filename2) if isinstance(n, (str, bytes, os.PathLike))]
+    if not names:  # a failed write() names no file; the driver and the units write only the store
+        return True
+    if not store.is_local:  # fsspec names objects by bucket path, with or without the protocol
+        base = store.url().split("://", 1)[-1].rstrip("/") + "/"
+        return any(os.fsdecode(n).split("://", 1)[-1].startswith(base) for n in names)
+    root = str(store.root)
+    return any(os.path.abspath(os.fsdecode(n)).startswith(root + os.sep)
+               or str(Path(os.fsdecode(n)).resolve()).startswith(root + os.sep) for n in names)
+
+
+@contextlib.contextmanager
+def _store_errors(store: Store) -> Iterator[dict[str, str]]:
+    """Turn an OSError of the store (ENOSPC, EFBIG, EACCES, EROFS, a folder where a file should
+    be) into a one-line StoreError: the store, the cause, what the run was doing, what to do.
+    The caller keeps ``phase["what"]`` up to date; a commit error names its dataset."""
+    phase = {"what": "planning the run"}
+    try:
+        yield phase
+    except OSError as exc:
+        if not _is_store_error(store, exc):
+            raise
+        what = phase["what"]
+        if getattr(exc, "graspforge_dataset", None):
+            what = f"committing {exc.graspforge_dataset!r}"
+        verb = "read" if what in ("planning the run", "reading current.json") else "write to"
+        try:
+            committed = ((store.root / "current.json").is_file() if store.is_local
+                         else store.exists("current.json"))
+        except OSError:  # the store cannot even be listed: say so without a second traceback
+            committed = False
+        kept = "the last committed version is intact" if committed else "nothing was committed"
+        raise StoreError(f"cannot {verb} the store {store.location}: {exc} while {what}. "
+                         f"Free space (or fix permissions) and rerun: finished units are cached "
+                         f"and {kept}.") from exc
+
+
+def _names_dataset(assemble):
+    """Tag an OSError raised while committing a dataset with the dataset's name."""
+    import functools
+
+    @functools.wraps(assemble)
+    def wrapper(*args, **kwargs):
+        try:
+            return assemble(*args, **kwargs)
+        except OSError as exc:
+            spec = kwargs.get("spec", args[2] if len(args) > 2 else None)
+            if not getattr(exc, "graspforge_dataset", None):
+                exc.graspforge_dataset = getattr(spec, "name", None)
+            raise
+    return wrapper
+
+
 @dataclass
 class RunOptions:
     """Everything ``graspforge run`` accepts besides the catalog and the store."""
@@ -86,11 +144,17 @@ def package_versions() -> dict[str, str]:
 @contextlib.contextmanager
 def connect(workers: int | None, scheduler: str | None, dashboard: bool = True) -> Iterator[Any]:
     """A dask Client: to ``scheduler`` if given, else to a fresh LocalCluster of ``workers``
-    single-threaded worker processes."""
+    single-threaded worker processes.
+
+    ``scheduler`` is an address (``tcp://host:8786``) or the path of a scheduler file written
+    by ``dask scheduler --scheduler-file`` (the usual hand-off on SLURM, where the address is
+    known only once the job runs)."""
     from distributed import Client, LocalCluster
 
     if scheduler:
-        with Client(scheduler, timeout="30s") as client:
+        target = ({"scheduler_file": scheduler} if "://" not in scheduler and Path(scheduler).is_file()
+                  else {"address": scheduler})
+        with Client(**target, timeout="30s") as client:
             yield client
         return
     n = workers or max(1, (os.cpu_count() or 2))
@@ -103,6 +167,10 @@ def connect(workers: int | None, scheduler: str | None, dashboard: bool = True) 
 @contextlib.contextmanager
 def _lock(store: Store) -> Iterator[None]:
     store.check_writable()
+    if not store.is_local:  # no flock on object storage: lock.json, created only if absent
+        with store.object_lock(StoreLocked):
+            yield
+        return
     f = open(store.root / ".lock", "a+")
     try:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -289,14 +357,128 @@ def _parallel(fn, items: list) -> list:
         return list(pool.map(fn, items))
 
 
+#: ``cache/_assembled/``: for each dataset version the runner assembled, the units it holds in
+#: order and the rows of each, so the next commit can take unchanged units' rows from it
+_ASSEMBLED = "_assembled"
+
+
+def _assembly_key(spec: schemas.DatasetSpec, version: str) -> str:
+    return digest({"assembled": spec.name, "major": spec.major, "version": version})
+
+
+def _committed_rows(store: Store, spec: schemas.DatasetSpec, ok: list[tuple[str, str]]):
+    """Where the rows of the units of ``ok`` already lie in the committed version of the
+    dataset: ``(info, {(entry_id, key): (start, rows)}, total rows)``, or None.
+
+    The committed version's record (``cache/_assembled``) must hash back to the version's
+    name, which is the hash of its units (so the record cannot describe other content), and
+    share at least one unit with ``ok``. A unit's rows are a pure function of its key, so the
+    rows of a shared unit in that version are exactly what reading the unit file would give."""
+    info = store.current().get("datasets", {}).get(spec.name)
+    if not info or info.get("format") != spec.format or f"/v{spec.major}/" not in f"/{info.get('path', '')}/":
+        return None
+    rec = store.unit_marker(_ASSEMBLED, _assembly_key(spec, info["version"]))
+    if rec is None or rec.get("status") != "ok":
+        return None
+    units = [(str(e), str(k)) for e, k in rec.get("units", [])]
+    rows = [int(n) for n in rec.get("unit_rows", [])]
+    if len(rows) != len(units) or \
+            digest({"dataset": spec.name, "schema": spec.version, "units": units})[:20] != info["version"]:
+        return None
+    where, start = {}, 0
+    for u, n in zip(units, rows):
+        where[u] = (start, n)
+        start += n
+    if not any(u in where for u in ok):
+        return None
+    return info, where, start
+
+
+def _record_assembly(store: Store, spec: schemas.DatasetSpec, version: str,
+                     ok: list[tuple[str, str]], rows: list[int]) -> None:
+    store.write_unit(_ASSEMBLED, _assembly_key(spec, version),
+                     {"status": "ok", "dataset": spec.name, "version": version,
+                      "units": [list(u) for u in ok], "unit_rows": [int(n) for n in rows]})
+
+
+def _owners_match(column, where: dict[tuple[str, str], tuple[int, int]]) -> bool:
+    """Does the entry column of a committed version hold each recorded unit's entry id on
+    exactly the unit's rows (a check that the version reads back in the recorded order)?"""
+    want = [e for (e, _), (_, n) in sorted(where.items(), key=lambda x: x[1][0]) for _ in range(n)]
+    return column.to_pylist() == want
+
+
+def _unit_tables(store: Store, stage: str, spec: schemas.DatasetSpec,
+                 ok: list[tuple[str, str]]) -> list[pa.Table]:
+    """The table of every ok unit, in order: unchanged units sliced from the committed version
+    (one Parquet read instead of one per unit), the others read from their unit files."""
+    prev = None
+    try:
+        found = _committed_rows(store, spec, ok)
+        if found is not None:
+            info, where, total = found
+            table = store.read_dataset(spec.name, info)
+            # the entry column: frame_id for the scene half (whose tables may name objects too)
+            col = next((c for c in ("frame_id", "object_id") if c in table.column_names), None)
+            if table.num_rows == total and (col is None or _owners_match(table.column(col), where)):
+                prev = where, table
+    except (OSError, ValueError, pa.ArrowException) as exc:  # unreadable: read the units instead
+        log.debug("not reusing the committed %s: %s", spec.name, exc)
+    where, table = prev if prev is not None else ({}, None)
+    fresh = [k for e, k in ok if (e, k) not in where]
+    read = dict(zip(fresh, _parallel(lambda k: store.read_unit_table(stage, k), fresh)))
+    # one chunk per unit whatever the source: Parquet's page boundaries follow the chunks of
+    # the table written (fixed-size list columns), so the layout must not depend on the source
+    return [(table.slice(*where[u]) if u in where else read[u[1]]).combine_chunks() for u in ok]
+
+
+def _unit_arrays(store: Store, stage: str, spec: schemas.DatasetSpec,
+                 ok: list[tuple[str, str]]) -> list[dict[str, np.ndarray]]:
+    """The arrays of every ok unit of a row-aligned array dataset, in order: unchanged units
+    sliced from the committed version's arrays, the others read from their unit files."""
+    id_col = spec.schema.names[0]
+    names = [id_col] + [a.name for a in spec.arrays]
+    prev = None
+    try:
+        found = _committed_rows(store, spec, ok)
+        if found is not None:
+            info, where, total = found
+            got = store.read_dataset(spec.name, info)
+            arrays = {n: got["arrays"][n][...] for n in names}
+            if all(len(a) == total for a in arrays.values()) and \
+                    _owners_match(got["index"].column(spec.schema.names[1]), where):
+                prev = where, arrays
+    except (OSError, ValueError, KeyError, pa.ArrowException) as exc:
+        log.debug("not reusing the committed %s: %s", spec.name, exc)
+    where, arrays = prev if prev is not None else ({}, None)
+    fresh = [k for e, k in ok if (e, k) not in where]
+    read = dict(zip(fresh, _parallel(lambda k: store.read_unit_arrays(stage, k), fresh)))
+    out = []
+    for u in ok:
+        if u in where:
+            a, n = where[u]
+            out.append({x: arrays[x][a:a + n] for x in names})
+        else:
+            out.append(read[u[1]])
+    return out
+
+
 def _assemble(store: Store, stage: str, spec: schemas.DatasetSpec, version: str,
               ok: list[tuple[str, str]]) -> dict[str, Any]:
-    """One dataset version from the ok units ``(entry_id, key)`` of a stage, in entry order."""
-    exists = store.dataset_dir(spec.name, spec.major, version).exists()  # then nothing is read
+    """One dataset version from the ok units ``(entry_id, key)`` of a stage, in entry order.
+
+    Unchanged units' rows come from the committed version of the dataset where it records
+    them (so a run that changed 1 % of a catalog reads one file per dataset and that 1 % of
+    unit files, not every unit file); the bytes written are the same either way, since they
+    depend only on the rows, which a unit's key fixes."""
+    exists = store.version_exists(spec.name, spec.major, version)  # then nothing is read
     if spec.format == "parquet":
         schema = schemas.descriptors_schema() if spec.name == "descriptors" else spec.schema
-        tables = [] if exists else _parallel(lambda k: store.read_unit_table(stage, k), [k for _, k in ok])
-        return store.commit_table(spec.name, spec.major, version, tables, schema)
+        tables = [] if exists else _unit_tables(store, stage, spec, ok)
+        info = store.commit_table(spec.name, spec.major, version, tables, schema)
+        if not exists:
+            _record_assembly(store, spec, version, ok, [t.num_rows for t in tables])
+        return info
     if exists:
         commit = store.commit_arrays if spec.aligned_with else store.commit_groups
         return commit(spec.name, spec.major, version, spec.empty(), {} if spec.aligned_with else [])
@@ -305,7 +487,7 @@ def _assemble(store: Store, stage: str, spec: schemas.DatasetSpec, version: str,
         groups = ((eid, store.read_unit_arrays(stage, k)) for eid, k in ok)
         return store.commit_groups(spec.name, spec.major, version, index.cast(spec.schema), groups)
     id_col, entry_col = spec.schema.names[:2]
-    arrays = _parallel(lambda k: store.read_unit_arrays(stage, k), [k for _, k in ok])
+    arrays = _unit_arrays(store, stage, spec, ok)
     ids = np.concatenate([a[id_col] for a in arrays]) if arrays else np.zeros(0, np.int64)
     owner = [eid for (eid, _), a in zip(ok, arrays) for _ in range(len(a[id_col]))]
     index = pa.table({id_col: pa.array(ids, pa.int64()), entry_col: pa.array(owner, pa.string())})
@@ -313,7 +495,12 @@ def _assemble(store: Store, stage: str, spec: schemas.DatasetSpec, version: str,
     for a in spec.arrays:
         parts = [x[a.name] for x in arrays]
         data[a.name] = np.concatenate(parts) if parts else np.zeros((0,), a.dtype)
-    return store.commit_arrays(spec.name, spec.major, version, index.cast(spec.schema), data)
+    info = store.commit_arrays(spec.name, spec.major, version, index.cast(spec.schema), data)
+    _record_assembly(store, spec, version, ok, [len(a[id_col]) for a in arrays])
+    return info
+
+
+_assemble = _names_dataset(_assemble)  # a full disk while committing names the dataset
 
 
 def _run_id() -> str:
@@ -444,7 +631,8 @@ def run_pipeline(catalog_path: str | Path, store_root: str | Path, opts: RunOpti
     started = _dt.datetime.now(_dt.timezone.utc).isoformat()
     catalog = read_catalog(catalog_path)
     store = Store(store_root)
-    with _lock(store):
+    with _lock(store), _store_errors(store) as phase:
+        store.current()  # an unreadable commit point fails the run now, not after the work
         store.clean_temporaries()
         t0 = time.perf_counter()
         plan = make_plan(catalog, store, seed=opts.seed, only=opts.only, overrides=opts.overrides)
@@ -457,16 +645,19 @@ def run_pipeline(catalog_path: str | Path, store_root: str | Path, opts: RunOpti
             t_exec = time.perf_counter()
             if plan.missing:
                 t_up = cluster.client_started()
+                phase["what"] = "computing the units (a worker could not write its unit files)"
                 results = _execute(plan, store, cluster.client, opts)
                 compute_seconds = time.perf_counter() - t_up
             exec_seconds = time.perf_counter() - t_exec
             t_commit = time.perf_counter()
+            phase["what"] = "committing the datasets"
             datasets, quarantine, no_grasps = _commit_datasets(plan, store)
             commit_seconds = time.perf_counter() - t_commit
             t_ds = time.perf_counter()
             ds_outputs, ds_stats = run_dataset_stages(
                 plan.dataset_stages, plan.dataset_params, opts.seed, store, datasets,
-                cluster.map_for, lambda st: _ok_markers(plan, store, st), echo=echo)
+                lambda st: (phase.update(what=f"running the dataset stage {st!r}"), cluster.map_for(st))[1],
+                lambda st: _ok_markers(plan, store, st), echo=echo)
             cluster.close_bars()
             datasets.update(ds_outputs)
             dataset_seconds = time.perf_counter() - t_ds
@@ -474,6 +665,7 @@ def run_pipeline(catalog_path: str | Path, store_root: str | Path, opts: RunOpti
                 # peak resident memory of each worker process over its lifetime (MiB)
                 cluster_info["peak_rss_mib"] = sorted(cluster.client.run(_peak_rss_mib).values())
         run_id = _run_id()
+        phase["what"] = "reading current.json"
         previous = store.current()
         merged = dict(previous.get("datasets", {}))
         merged.update(datasets)
@@ -499,11 +691,13 @@ def run_pipeline(catalog_path: str | Path, store_root: str | Path, opts: RunOpti
         }
         refuse = opts.strict and bool(quarantine)
         manifest["committed"] = changed and not refuse
+        phase["what"] = "writing the run manifest"
         manifest_path = store.write_manifest(run_id, manifest)
         if refuse:
             raise StrictFailure(f"{len(quarantine)} quarantined entr{'y' if len(quarantine) == 1 else 'ies'} "
                                 f"and --strict: run {run_id} was not committed (see {manifest_path})")
         if changed:
+            phase["what"] = "writing current.json (the commit point)"
             store.write_current({"format": 1, "committed_by": run_id, "datasets": merged})
         return RunResult(run_id=run_id, manifest_path=manifest_path, manifest=manifest,
                          committed=manifest["committed"])

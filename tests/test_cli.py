@@ -36,6 +36,7 @@ def test_run_embedded_cluster_then_query_status_describe(tmp_path):
     assert "dashboard" in p.stdout  # the Dask dashboard address is shown
     summary = json.loads((tmp_path / "s.json").read_text())
     assert summary["committed"] and summary["outputs"]["objects"] == 1
+    assert summary["status"] == "ok" and summary["exit_code"] == 0 and summary["error"] is None
 
     q = gf("query", "--store", store, "--format", "json", "SELECT count(*) AS n FROM robustness")
     n = json.loads(q.stdout)[0]["n"]
@@ -63,8 +64,12 @@ def test_run_embedded_cluster_then_query_status_describe(tmp_path):
 
 def test_bad_parameter_is_a_clear_error(tmp_path):
     cat = write_catalog(tmp_path / "cat", {"061_foam_brick": ycb("061_foam_brick")})
-    p = gf("run", "--catalog", cat, "--store", tmp_path / "s", "--set", "grasps.n_grasp=5", check=False)
+    p = gf("run", "--catalog", cat, "--store", tmp_path / "s", "--set", "grasps.n_grasp=5",
+           "--summary-json", tmp_path / "fail.json", check=False)
     assert p.returncode == 1 and "unknown parameter" in p.stderr and "n_grasps" in p.stderr
+    summary = json.loads((tmp_path / "fail.json").read_text())
+    assert summary["status"] == "failed" and summary["exit_code"] == 1 and not summary["committed"]
+    assert "unknown parameter" in summary["error"] and summary["run_id"] is None
     p = gf("run", "--catalog", cat, "--store", tmp_path / "s", "--only", "nope", check=False)
     assert p.returncode == 1 and "unknown stage" in p.stderr
 
@@ -94,3 +99,20 @@ def test_gc_keeps_what_recent_runs_name_and_removes_the_rest(tmp_path):
     assert all(r["entries"] == 1 and r["total_s"] > 0 for r in h)
     bad = gf("gc", "--store", store, "--keep", "0", check=False)
     assert bad.returncode == 1 and "keep must be at least 1" in bad.stderr
+
+
+def test_a_locked_store_exits_4_and_says_so_in_the_summary(tmp_path):
+    """A second run while one holds the store's lock does nothing and exits 4 (not 1), so a
+    scheduler can tell "still running" from "failed"."""
+    import fcntl
+
+    cat = write_catalog(tmp_path / "cat", {"061_foam_brick": ycb("061_foam_brick")})
+    store = tmp_path / "store"
+    store.mkdir()
+    with open(store / ".lock", "a+") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # what a running graspforge holds
+        p = gf("run", "--catalog", cat, "--store", store, "--summary-json", tmp_path / "s.json", check=False)
+    assert p.returncode == 4 and "another graspforge run is using" in p.stderr, p.stderr
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary["status"] == "locked" and summary["exit_code"] == 4
+    assert not (store / "cache").exists() and not (store / "current.json").exists()
