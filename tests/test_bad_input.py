@@ -59,7 +59,6 @@ def _tiled_spheres(n_faces: int) -> np.ndarray:
 
 
 # -- 1. the whole of ../shared/data/meshes ---------------------------------------------------
-@pytest.mark.skipif(not MESHES.is_dir(), reason="needs ../shared/data/meshes")
 def test_every_shared_mesh_is_committed_or_quarantined_with_a_specific_reason(tmp_path, cluster2):
     cat = tmp_path / "catalog.yaml"
     cat.write_text(yaml.safe_dump({"root": str(MESHES), "sources": {
