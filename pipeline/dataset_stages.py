@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -32,6 +33,8 @@ from graspforge.stages.errors import BadInput
 from .hashing import canonical_json, digest
 from .seeds import unit_seed_sequence
 from .store import Store
+
+log = logging.getLogger(__name__)
 
 __all__ = ["DatasetStage", "DatasetContext", "DatasetOutput", "dataset_stages",
            "resolve_dataset_stages", "run_dataset_stages", "dask_map", "FOREST_MODEL"]
@@ -349,31 +352,60 @@ def build_dataset_params(stage: DatasetStage, overrides: dict[str, Any]):
 # --- execution ------------------------------------------------------------------------------
 
 
+#: how often a map resubmits the items whose shared data a dead worker took with it
+_MAP_ATTEMPTS = 5
+
+
 def dask_map(client, progress: Callable[[str, int, int], None] | None = None, label: str = ""):
     """A ``map(fn, items, shared)`` that runs each item as one Dask task.
 
-    ``shared`` (large arrays every task reads) is scattered to every worker once; results come
-    back in item order, so the caller's result never depends on scheduling. Several threads may
-    call it at once (one per outer fold): ``progress(label, done, added)`` reports tasks added
-    and finished as increments, so concurrent calls share one bar."""
+    ``shared`` (large arrays every task reads) is scattered once, as one copy that Dask moves
+    to the workers that need it; results come back in item order, so the caller's result never
+    depends on scheduling. Several threads may call it at once (one per outer fold):
+    ``progress(label, done, added)`` reports tasks added and finished as increments, so
+    concurrent calls share one bar.
+
+    A worker killed mid-map loses what it held. A task that dies with it is retried by Dask;
+    scattered data cannot be recomputed, so the tasks that needed it come back cancelled, and
+    those items are resubmitted with the shared data scattered again (as is a scatter that
+    failed because its target worker had just died). (``broadcast=True``
+    would replicate eagerly, but a replication towards a dead worker retries forever:
+    dask/distributed#5704.) An exception raised by ``fn`` itself is never retried."""
     from distributed import as_completed
 
     def run(fn, items, shared):
         items = list(items)
-        if not items:
-            return []
-        sh = {k: client.scatter(v, broadcast=True, hash=False) for k, v in shared.items()}
-        token = digest([label, fn.__name__, time.time_ns(), id(items)])[:10]
-        futs = [client.submit(fn, sh, *it, key=f"{label}-{fn.__name__}-{i}-{token}", pure=False,
-                              retries=2) for i, it in enumerate(items)]
-        if progress:
-            progress(label, 0, len(futs))
-        index = {f.key: i for i, f in enumerate(futs)}
-        out: list[Any] = [None] * len(futs)
-        for f in as_completed(futs):
-            out[index[f.key]] = f.result()
-            if progress:
-                progress(label, 1, 0)
+        out: list[Any] = [None] * len(items)
+        pending = list(range(len(items)))
+        if progress and items:
+            progress(label, 0, len(items))
+        for attempt in range(_MAP_ATTEMPTS):
+            if not pending:
+                break
+            try:
+                sh = {k: client.scatter(v, hash=False) for k, v in shared.items()}
+            except OSError as exc:  # the worker chosen to hold it died before the scheduler knew
+                log.warning("%s: scattering the shared data failed (%s); retrying", label, exc)
+                time.sleep(0.5 * (attempt + 1))
+                continue
+            token = digest([label, fn.__name__, time.time_ns(), id(items), attempt])[:10]
+            futs = {client.submit(fn, sh, *items[i], key=f"{label}-{fn.__name__}-{i}-{token}",
+                                  pure=False, retries=2): i for i in pending}
+            lost = []
+            for f in as_completed(list(futs)):
+                if f.status == "cancelled":  # its shared data died with a worker
+                    lost.append(futs[f])
+                    continue
+                out[futs[f]] = f.result()  # raises fn's own exception (or KilledWorker)
+                if progress:
+                    progress(label, 1, 0)
+            if lost:
+                log.warning("%s: %d of %d tasks lost their shared data with a worker; "
+                            "resubmitting them (attempt %d)", label, len(lost), len(futs), attempt + 2)
+            pending = sorted(lost)
+        if pending:
+            raise RuntimeError(f"{label}: {len(pending)} tasks lost their inputs with dead workers "
+                               f"{_MAP_ATTEMPTS} times; check the workers' memory and logs, then rerun")
         return out
 
     return run

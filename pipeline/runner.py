@@ -544,6 +544,8 @@ class _LazyCluster:
         self.stack, self.opts, self.echo, self.info = stack, opts, echo, info
         self.client = None
         self.bars: dict[str, Any] = {}
+        self._since: float | None = None  # the scheduler's clock when the run's cluster was up
+        self._start: set[str] = set()
 
     def client_started(self) -> float:
         """Start the cluster if needed; return the time it was ready (perf_counter)."""
@@ -552,6 +554,8 @@ class _LazyCluster:
                 connect(self.opts.workers, self.opts.scheduler, self.opts.dashboard))
             self.client.run(_warm_up)
             info = self.client.scheduler_info()
+            self._since = self._scheduler_time()
+            self._start = set(info.get("workers", {}))
             self.info.clear()
             self.info.update({"mode": "scheduler" if self.opts.scheduler else "LocalCluster",
                               "scheduler": self.client.scheduler.address,
@@ -560,6 +564,48 @@ class _LazyCluster:
             if self.opts.progress:
                 self.echo(f"dask: {self.info['workers']} worker(s), dashboard {self.client.dashboard_link}")
         return time.perf_counter()
+
+    def _scheduler_time(self) -> float | None:
+        """The scheduler's clock (its events are stamped with it), or None if it runs nothing."""
+        from distributed.metrics import time as clock
+
+        try:
+            return float(self.client.run_on_scheduler(clock))
+        except Exception as exc:  # noqa: BLE001 (a note never fails a run; e.g. no pickle)
+            log.debug("cannot read the scheduler's clock: %s", exc)
+            return None
+
+    def record_workers(self) -> None:
+        """Record in the cluster info the workers at the end of the run and how many left (or
+        joined) since it started: a worker that died (SIGKILL, OOM) is removed by the scheduler,
+        and one its nanny restarts comes back under a new address, so it counts as one left and
+        one joined. Counted from the scheduler's remove-/add-worker events since the start (one
+        call, filtered on the scheduler); where those cannot be read, from the worker sets at
+        the start and the end (which misses a worker that joined and left in between)."""
+        if self.client is None:
+            return
+        end = set(self.client.scheduler_info().get("workers", {}))
+        self.info["workers_at_end"] = len(end)
+
+        def worker_events(since, dask_scheduler=None):  # nested: sent by value, needs no graspforge
+            left, joined = set(), set()
+            for topic, events in dask_scheduler.get_events().items():
+                for t, msg in events:
+                    action = msg.get("action") if isinstance(msg, dict) else None
+                    if t >= since and action in ("remove-worker", "add-worker"):
+                        (left if action == "remove-worker" else joined).add(msg.get("worker", topic))
+            return sorted(left), sorted(joined)
+
+        left = joined = None
+        if self._since is not None:
+            try:
+                left, joined = self.client.run_on_scheduler(worker_events, self._since)
+            except Exception as exc:  # noqa: BLE001 (as above)
+                log.debug("cannot read the scheduler's worker events: %s", exc)
+        if left is None:
+            left, joined = sorted(self._start - end), sorted(end - self._start)
+        self.info["workers_left"] = len(left)
+        self.info["workers_joined"] = len(joined)
 
     def map_for(self, stage: str):
         """A Dask-backed ``map`` for a dataset stage, with a progress bar of its tasks."""
@@ -664,6 +710,7 @@ def run_pipeline(catalog_path: str | Path, store_root: str | Path, opts: RunOpti
             if cluster.client is not None:
                 # peak resident memory of each worker process over its lifetime (MiB)
                 cluster_info["peak_rss_mib"] = sorted(cluster.client.run(_peak_rss_mib).values())
+                cluster.record_workers()  # workers at the end, and how many left during the run
         run_id = _run_id()
         phase["what"] = "reading current.json"
         previous = store.current()

@@ -4,7 +4,9 @@
   recomputes exactly the units that had not finished, to the clean result;
 - a worker process SIGKILLed while it runs a per-entry task and again while it runs a dataset
   stage task, on a cluster started with the distributed CLI (with and without a nanny): the run
-  completes and commits the clean result;
+  completes and commits the clean result; the same on a small rendered-scene catalog, with the
+  kills inside the scene-model stages (a screening task, then a scene-forest task); the
+  manifest counts the workers that left;
 - a write limit (RLIMIT_FSIZE: every write past it fails with EFBIG, as on a full disk) on
   the workers or on the commit: exit code 1, one clear line naming the store, the cause and what
   to do, the previous commit intact and readable; the rerun without it gives the clean result;
@@ -30,6 +32,8 @@ import pytest
 from graspforge.pipeline.runner import RunOptions, run_pipeline
 from graspforge.pipeline.store import Store, StoreError
 from tests.helpers import dataset_files, write_catalog, ycb
+from tests.test_dataset_stages import _catalog as _model_catalog
+from tests.test_notebooks import TRIM
 
 NAMES = ["003_cracker_box", "005_tomato_soup_can", "006_mustard_bottle", "011_banana",
          "025_mug", "055_baseball", "061_foam_brick"]
@@ -136,10 +140,14 @@ def _cli_cluster(folder: Path, n_workers: int, nanny: bool):
 _executing = lambda dask_worker: sorted(str(ts.key) for ts in dask_worker.state.executing)  # noqa: E731
 
 
-def _kill_worker_running(client, prefix: str, driver: subprocess.Popen, timeout: float = 240) -> dict:
-    """SIGKILL the worker process that is executing a task whose key starts with ``prefix``."""
+def _kill_worker_running(client, prefix: str, driver: subprocess.Popen, timeout: float = 240,
+                         stuck=lambda: None) -> dict:
+    """SIGKILL the worker process that is executing a task whose key starts with ``prefix``
+    (``stuck()``: a reason to give up early, or None)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and driver.poll() is None:
+        if (why := stuck()) is not None:
+            raise AssertionError(why)
         running = client.run(_executing, on_error="ignore")
         for addr, keys in sorted(running.items()):
             key = next((k for k in keys if k.startswith(prefix)), None)
@@ -151,7 +159,7 @@ def _kill_worker_running(client, prefix: str, driver: subprocess.Popen, timeout:
             os.kill(pid, signal.SIGKILL)
             return {"address": addr, "pid": pid, "key": key}
         time.sleep(0.05)
-    raise AssertionError(f"no worker ran a {prefix!r} task while the run was going "
+    raise AssertionError(stuck() or f"no worker ran a {prefix!r} task while the run was going "
                          f"(driver exit code {driver.poll()})")
 
 
@@ -197,6 +205,7 @@ def test_worker_sigkilled_mid_stage_the_run_completes_to_the_clean_result(tmp_pa
     m = _committed_manifest(store)
     assert m["committed"] and m["cluster"]["mode"] == "scheduler"
     assert m["cluster"]["workers"] == n_workers  # at the start of the run
+    _assert_workers_left(m["cluster"], n_workers, nanny)
     assert m["dataset_stages"]["pfc_forest"]["status"] == "ok"
     for s in STAGES:
         st = m["stages"][s]
@@ -204,6 +213,104 @@ def test_worker_sigkilled_mid_stage_the_run_completes_to_the_clean_result(tmp_pa
     assert m["quarantine"] == []
     assert not list(store.rglob(".tmp-*"))
     assert dataset_files(store) == clean
+
+
+def _assert_workers_left(cluster: dict, n_workers: int, nanny: bool) -> None:
+    """Two kills: two workers left; a nanny brings each back under a new address."""
+    assert cluster["workers_left"] == 2, cluster
+    assert cluster["workers_joined"] == (2 if nanny else 0), cluster
+    assert cluster["workers_at_end"] == (n_workers if nanny else n_workers - 2), cluster
+
+
+# the scene-model stages: a small rendered-scene catalog (4 scans, 8 scenes), the notebooks'
+# trimmed models (no screening variants or forest ablations, few trees)
+SCENE_DATASET_STAGES = ["pfc_forest", "screening", "forest", "evaluation"]
+
+
+@pytest.fixture(scope="module")
+def scene_catalog(tmp_path_factory):
+    import yaml
+
+    cat = _model_catalog(tmp_path_factory.mktemp("faults-scenes") / "cat")
+    raw = yaml.safe_load(cat.read_text())
+    for stage, over in TRIM.items():
+        raw["params"].setdefault(stage, {}).update(over)
+    cat.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return cat
+
+
+@pytest.fixture(scope="module")
+def scene_clean(scene_catalog, cluster2, tmp_path_factory):
+    """The committed dataset files of an undisturbed run of ``scene_catalog``."""
+    root = tmp_path_factory.mktemp("scene-clean") / "store"
+    result = run_pipeline(scene_catalog, root, RunOptions(scheduler=cluster2, progress=False))
+    for s in SCENE_DATASET_STAGES:
+        assert result.manifest["dataset_stages"][s]["status"] == "ok", s
+    return dataset_files(root)
+
+
+def _stuck_replicating(folder: Path):
+    """A check that the scheduler is stuck replicating a scatter to a killed worker.
+
+    ``Scheduler.replicate`` (behind ``client.scatter(..., broadcast=True)``) fixes its target
+    workers when it starts and retries a removed one forever (dask/distributed#5704), so a
+    worker killed mid-replication would hang the run. ``dask_map`` no longer broadcasts; this
+    makes a regression fail in seconds instead of at the test's timeout. (Scattered data lost
+    with a worker is expected: dask_map resubmits the tasks that needed it.)"""
+    def check():
+        text = (folder / "cluster.log").read_text(errors="replace")
+        if "failed during replication" in text:
+            return ("the scheduler is stuck replicating a broadcast scatter to the killed worker "
+                    "(dask/distributed#5704); the run would hang")
+        return None
+    return check
+
+
+def _wait(driver: subprocess.Popen, timeout: float, stuck) -> int:
+    deadline = time.monotonic() + timeout
+    while driver.poll() is None:
+        if (why := stuck()) is not None:
+            raise AssertionError(why)
+        if time.monotonic() > deadline:
+            raise subprocess.TimeoutExpired(driver.args, timeout)
+        time.sleep(0.2)
+    return driver.returncode
+
+
+@pytest.mark.parametrize("nanny", [False, True], ids=["no-nanny", "nanny"])
+def test_worker_sigkilled_in_the_scene_model_stages_the_run_completes_to_the_clean_result(
+        tmp_path, scene_catalog, scene_clean, nanny):
+    """``dask_map`` submits a dataset stage's tasks as ``<stage>-<fn>-<i>-<token>``: kill the
+    worker running a screening task (a fold's forest or permutation-importance task), then the
+    one running a scene-forest task (trees of a fold, a baseline)."""
+    n_workers = 2 if nanny else 3
+    store = tmp_path / "store"
+    with _cli_cluster(tmp_path, n_workers, nanny) as (address, client, procs):
+        log = open(tmp_path / "run.log", "w")
+        driver = subprocess.Popen(_cli("--catalog", scene_catalog, "--store", store,
+                                       "--scheduler", address), stdout=log, stderr=subprocess.STDOUT)
+        stuck = _stuck_replicating(tmp_path)
+        try:
+            first = _kill_worker_running(client, "screening-", driver, stuck=stuck)
+            second = _kill_worker_running(client, "forest-", driver, stuck=stuck)
+            rc = _wait(driver, 400, stuck)
+        finally:
+            if driver.poll() is None:
+                driver.kill()
+        assert rc == 0, (tmp_path / "run.log").read_text()[-3000:]
+        assert _gone(first["pid"]) and _gone(second["pid"])
+        if not nanny:
+            assert sorted(p.returncode for p in procs[1:] if p.poll() is not None) == [-9, -9]
+
+    m = _committed_manifest(store)
+    assert m["committed"] and m["cluster"]["workers"] == n_workers
+    _assert_workers_left(m["cluster"], n_workers, nanny)
+    assert sorted(m["dataset_stages"]) == sorted(SCENE_DATASET_STAGES)
+    for s, st in m["dataset_stages"].items():
+        assert st["status"] == "ok" and not st["cached"], (s, st)
+    assert m["quarantine"] == []
+    assert not list(store.rglob(".tmp-*"))
+    assert dataset_files(store) == scene_clean
 
 
 # -- a full disk -----------------------------------------------------------------------------
