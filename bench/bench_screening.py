@@ -154,7 +154,8 @@ def main() -> int:
         print(f"  fold {k:>2}: rows {inf.get('rows')}, gated {inf.get('n_gated')}, "
               f"k*={inf['k_star']}, tasks {inf.get('tasks')}, serial phase1 {ph.get('phase1', 0):.2f} s,"
               f" phase2 {ph.get('phase2', 0):.2f} s, total {ph.get('total', 0):.2f} s")
-    if any(m["calls"] != modes["serial"]["calls"] for m in modes.values()):
+    # the outer folds call map from their own threads, so compare the calls, not their order
+    if any(sorted(m["calls"]) != sorted(modes["serial"]["calls"]) for m in modes.values()):
         print("  (map calls differ between modes!)")
 
     s0, s1, s2 = modes["serial"]["s"], modes["1 worker"]["s"], modes["2 workers"]["s"]
