@@ -7,6 +7,7 @@ Depth images are exact ray intersections: a plane ``n·X = d`` gives ``z = d / (
 from __future__ import annotations
 
 import numpy as np
+import trimesh
 
 from graspforge.stages.frame import Frame, Layout
 
@@ -97,3 +98,21 @@ def scene_frame(shape=(240, 320), *, spheres=(), boxes=(), T=None, K=None, masks
                  bin_height=0.1, bin_wall=0.01) if layout else None
     return Frame(frame_id=frame_id, color=color, depth=depth, K=K, cam_to_base=T,
                  masks=idx.astype(np.int16) if masks else None, layout=lay)
+
+
+# -- big meshes (tests/test_bad_input.py, bench/bench_big_mesh.py) ---------------------------
+
+def binary_stl(triangles: np.ndarray) -> bytes:
+    """A binary STL of (F, 3, 3) triangles, written with numpy (no per-face loop)."""
+    rec = np.zeros(len(triangles), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")])
+    rec["v"] = triangles
+    return b"\0" * 80 + np.uint32(len(rec)).tobytes() + rec.tobytes()
+
+
+def tiled_spheres(n_faces: int) -> np.ndarray:
+    """A real mesh of ``n_faces`` triangles: a grid of closed 2 mm icospheres, 20 cm across."""
+    tri = trimesh.creation.icosphere(5, radius=0.002).triangles.astype("<f4")
+    k = -(-n_faces // len(tri))
+    side = int(np.ceil(k ** (1 / 3)))
+    grid = np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 3)[:k] * 0.005
+    return (tri[None] + grid[:, None, None, :].astype("<f4")).reshape(-1, 3, 3)[:n_faces]

@@ -21,6 +21,7 @@ from graspforge.pipeline.store import Store
 from graspforge.stages import BadInput
 from graspforge.stages.objects import ObjectParams, prepare_object
 
+from tests._synthetic import binary_stl as _binary_stl, tiled_spheres as _tiled_spheres
 from tests.helpers import SHARED, ycb
 
 MESHES = SHARED / "meshes"
@@ -40,22 +41,6 @@ def _run_objects(catalog: Path, store: Path, scheduler: str):
     q = {x["entry"].split("/", 1)[1]: x["reason"]
          for x in s.read_dataset("quarantine", cur["quarantine"]).to_pylist() if x["stage"] == "objects"}
     return objects, q, r
-
-
-def _binary_stl(triangles: np.ndarray) -> bytes:
-    """A binary STL of (F, 3, 3) triangles, written with numpy (no per-face loop)."""
-    rec = np.zeros(len(triangles), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")])
-    rec["v"] = triangles
-    return b"\0" * 80 + np.uint32(len(rec)).tobytes() + rec.tobytes()
-
-
-def _tiled_spheres(n_faces: int) -> np.ndarray:
-    """A real mesh of ``n_faces`` triangles: a grid of closed 2 mm icospheres, 20 cm across."""
-    tri = trimesh.creation.icosphere(5, radius=0.002).triangles.astype("<f4")
-    k = -(-n_faces // len(tri))
-    side = int(np.ceil(k ** (1 / 3)))
-    grid = np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 3)[:k] * 0.005
-    return (tri[None] + grid[:, None, None, :].astype("<f4")).reshape(-1, 3, 3)[:n_faces]
 
 
 # -- 1. the whole of ../shared/data/meshes ---------------------------------------------------
