@@ -34,9 +34,49 @@ A catalog file looks like::
         color: "{dir}/{stem}.png"           # colour file for each depth file ({dir} {stem} {name})
         camera: tum/CAMERA.json             # intrinsics (and depth_png_units_per_meter)
         depth_units_per_meter: 5000         # required for PNG depth unless the camera file has it
+      graspnet:
+        kind: captures
+        format: png
+        depth: "graspnet/*/depth.png"
+        color: "{dir}/color.png"
+        camera: graspnet/CAMERA.json
+        workspace: {mask: "{dir}/workspace_mask.png"}   # GraspNet's table region, non-zero = in
+      bins:
+        kind: captures
+        format: npy                         # bin-picking convention: depth_N.npy + color_N.png
+        depth: "bins/depth_*.npy"           # float metres, invalid = NaN or <= 0
+        color: "{dir}/color_{match}.png"    # {match}: what the glob's single * matched ("N")
+        masks: "{dir}/segmask_{match}.png"  # per-frame object mask, non-zero = object
+        intrinsics: {fx: 552.5, fy: 552.5, cx: 255.5, cy: 191.5}   # required for npy
+        cam_to_base: [1, 0, 0, 0,  0, -1, 0, 0,  0, 0, -1, 0.8,  0, 0, 0, 1]
+        workspace: {box: {x: [-0.2, 0.2], y: [-0.15, 0.15], z: [0.005, 0.3]}}
+
+Capture sources (``kind: captures``)
+------------------------------------
+- ``format``: ``npz`` (``glob:`` of ``.npz`` files with depth, colour and ``K``), ``png``
+  (``depth:`` glob of 16-bit PNGs, ``color:`` template) or ``npy`` (``depth:`` glob of ``.npy``
+  float-metre arrays, ``color:`` template; needs ``camera:`` or ``intrinsics:``, and takes
+  only K from the camera file: an integer array needs ``depth_units_per_meter``).
+- Templates of per-frame files (``color``, ``workspace.mask``, ``masks``) are relative to the
+  root and may use ``{dir}`` (the depth/npz file's folder, relative to the root), ``{stem}``,
+  ``{name}`` and ``{match}`` (what the single ``*`` of the glob's file-name part matched, e.g.
+  ``0`` for ``depth_0.npy`` under ``depth_*.npy``). Every such file must exist.
+- Colour of another size than the depth is resampled onto the depth grid when the aspect ratios
+  agree within 1 % (else the frame is quarantined); ``camera`` / ``intrinsics`` are the
+  *depth* image's.
+- ``workspace``: exactly one of ``{mask: "<template>"}`` (a per-frame image, non-zero =
+  inside, the depth's size), ``{polygon: [[u, v], ...]}`` (≥ 3 pixel vertices, pixel centres at
+  integer coordinates, even-odd rule), ``{box_px: [u0, v0, u1, v1]}`` (inclusive integer pixel
+  box, ``u0 < u1``, ``v0 < v1``) or ``{box: {x: [lo, hi], y: [lo, hi], z: [lo, hi]}}`` (metres in
+  the robot base frame; needs ``cam_to_base``). Without it the workspace is found automatically.
+- ``masks: "<template>"``: a per-frame object mask (e.g. ``segmask_N.png``); several non-zero
+  values are one instance each, a binary mask's 8-connected components are the instances.
+- ``cam_to_base``: 16 numbers row-major (the frame's ``pose_source`` is then ``declared``, else
+  ``support``: the pose is estimated from the dominant plane).
 
 Validation collects every problem (unknown keys, bad units, globs that match nothing, paths
-escaping the root, duplicate ids, unreadable masses or grasp files) before anything runs.
+escaping the root, duplicate ids, unreadable masses or grasp files, per-frame files that do not
+exist, malformed workspaces) before anything runs.
 """
 from __future__ import annotations
 
@@ -146,11 +186,21 @@ class FrameEntry:
     entry_id : str
         The frame_id (``<source>-<stem>`` unless the ``id`` template says otherwise).
     format : str
-        ``"npz"`` (one file) or ``"png"`` (colour + depth files).
+        ``"npz"`` (one file), ``"png"`` or ``"npy"`` (colour + depth files).
     paths, rel_paths : tuple of str
-        ``(npz,)`` or ``(color, depth)``; absolute and relative to the root.
+        Every file the frame reads (all of them enter its fingerprint), absolute and relative to
+        the root, in the order of ``roles``.
     capture : tuple of (str, value)
-        The :class:`graspforge.stages.captures.CaptureSpec` fields declared by the catalog.
+        The :class:`graspforge.stages.captures.CaptureSpec` fields declared by the catalog
+        (``workspace`` and ``masks`` included, so they enter the cache key).
+    roles : tuple of str
+        The role of each path: ``("npz",)`` or ``("color", "depth")``, then
+        ``"workspace_mask"`` and ``"masks"`` when declared, e.g.
+        ``("color", "depth", "workspace_mask", "masks")``. Empty → the format's default.
+    workspace : tuple or None
+        The declared workspace as the spec holds it (hashable): ``("mask",)`` (the file is the
+        ``"workspace_mask"`` path), ``("polygon", ((u, v), ...))``, ``("box_px", (u0, v0, u1,
+        v1))`` or ``("box", ((x0, x1), (y0, y1), (z0, z1)))``; None when not declared.
     """
 
     entry_id: str
@@ -159,12 +209,25 @@ class FrameEntry:
     paths: tuple[str, ...]
     rel_paths: tuple[str, ...]
     capture: tuple[tuple[str, Any], ...]
+    roles: tuple[str, ...] = ()
+    workspace: tuple | None = None
 
     kind = "real"
 
+    def __post_init__(self) -> None:
+        if not self.roles:
+            object.__setattr__(self, "roles", ("npz",) if self.format == "npz" else ("color", "depth"))
+        if len(self.roles) != len(self.paths) or len(self.paths) != len(self.rel_paths):
+            raise ValueError(f"FrameEntry {self.entry_id}: roles, paths and rel_paths differ in length")
+
     @property
     def rel_path(self) -> str:
-        return self.rel_paths[-1]
+        """The depth (or npz) file, relative to the root."""
+        return self.rel_paths[self.roles.index("npz" if self.format == "npz" else "depth")]
+
+    def files(self) -> dict[str, tuple[str, str]]:
+        """Role → (absolute path, path relative to the root)."""
+        return {r: (p, q) for r, p, q in zip(self.roles, self.paths, self.rel_paths)}
 
 
 @dataclass(frozen=True)
@@ -340,45 +403,139 @@ def _grasp_source(name: str, cfg: dict, spec: CatalogSpec, allow_outside: bool) 
 
 
 _CAPTURE_KEYS = {"kind", "format", "glob", "depth", "color", "id", "camera", "depth_units",
-                 "depth_units_per_meter", "invalid", "intrinsics", "cam_to_base", "description"}
+                 "depth_units_per_meter", "invalid", "intrinsics", "cam_to_base", "workspace",
+                 "masks", "description"}
+_CAPTURE_FORMATS = ("npz", "png", "npy")
+_FILE_FIELDS = {"dir", "stem", "name", "match"}
+_WORKSPACE_KINDS = ("mask", "polygon", "box_px", "box")
 _SCENE_KEYS = {"kind", "meshes", "objects", "scenes", "render", "description"}
 
 
 def _template(where: str, template: str, allowed: set[str], problems: list[Problem]) -> bool:
     fields = set(re.findall(r"{(\w*)}", template))
-    if fields - allowed:
+    try:
+        template.format(**{f: "x" for f in allowed})
+        malformed = False
+    except (ValueError, IndexError, KeyError):  # "{dir", "{0}", "{dir.x}" …
+        malformed = True
+    if fields - allowed or malformed:
         problems.append(Problem(where, f"template {template!r} may use only "
-                                       + ", ".join("{%s}" % f for f in sorted(allowed))))
+                                       + ", ".join("{%s}" % f for f in sorted(allowed))
+                                       + (" (and its braces must pair)" if malformed else "")))
         return False
     return True
 
 
+def _number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and bool(np.isfinite(x))
+
+
+def _single_star(pattern: str) -> bool:
+    """The glob's file-name part holds exactly one ``*`` and no other wildcard."""
+    last = Path(pattern).name
+    return last.count("*") == 1 and not any(c in last for c in "?[")
+
+
+def _glob_match(pattern: str, name: str) -> str | None:
+    """What the single ``*`` of the glob's file-name part matched in ``name`` (else None)."""
+    if not _single_star(pattern):
+        return None
+    pre, post = Path(pattern).name.split("*")
+    if not (name.startswith(pre) and name.endswith(post) and len(name) >= len(pre) + len(post)):
+        return None
+    return name[len(pre):len(name) - len(post)]
+
+
+def _capture_workspace(where: str, ws: Any, has_pose: bool, problems: list[Problem]
+                       ) -> tuple[tuple, str | None] | None:
+    """The catalog's ``workspace:`` → (the spec's workspace tuple, mask template or None);
+    None (with problems added) when it is malformed."""
+    example = "e.g. workspace: {box_px: [100, 50, 540, 430]}"
+    if not isinstance(ws, dict):
+        problems.append(Problem(where, "workspace must be a mapping with exactly one of "
+                                       f"{', '.join(_WORKSPACE_KINDS)}; {example}"))
+        return None
+    unknown = sorted(map(str, set(ws) - set(_WORKSPACE_KINDS)))
+    kinds = [k for k in _WORKSPACE_KINDS if k in ws]
+    if unknown:
+        problems.append(Problem(where, f"workspace has unknown key(s) {', '.join(unknown)} "
+                                       f"(known: {', '.join(_WORKSPACE_KINDS)})"))
+    if len(kinds) != 1:
+        problems.append(Problem(where, f"workspace must have exactly one of "
+                                       f"{', '.join(_WORKSPACE_KINDS)}; got "
+                                       f"{', '.join(kinds) or 'none'} (pick one)"))
+    if unknown or len(kinds) != 1:
+        return None
+    kind, v = kinds[0], ws[kinds[0]]
+    if kind == "mask":
+        if not isinstance(v, str) or not v:
+            problems.append(Problem(where, "workspace.mask is a template of the per-frame mask "
+                                           "image, e.g. \"{dir}/workspace_mask.png\""))
+            return None
+        if not _template(f"{where}.workspace.mask", v, _FILE_FIELDS, problems):
+            return None
+        return ("mask",), v
+    if kind == "polygon":
+        ok = (isinstance(v, list) and all(isinstance(p, list) and len(p) == 2
+                                          and all(_number(c) for c in p) for p in v))
+        if not ok or len(v) < 3:
+            got = f"{len(v)} vertices" if ok else repr(v)
+            problems.append(Problem(where, "workspace.polygon needs at least 3 [u, v] pixel "
+                                           f"vertices (finite numbers); got {got}"))
+            return None
+        return ("polygon", tuple((float(u), float(w)) for u, w in v)), None
+    if kind == "box_px":
+        ok = (isinstance(v, list) and len(v) == 4
+              and all(isinstance(c, int) and not isinstance(c, bool) for c in v))
+        if not ok or not (v[0] < v[2] and v[1] < v[3]):
+            problems.append(Problem(where, "workspace.box_px is [u0, v0, u1, v1]: 4 integer pixel "
+                                           "indices, inclusive, with u0 < u1 and v0 < v1; got "
+                                           f"{v!r}"))
+            return None
+        return ("box_px", tuple(int(c) for c in v)), None
+    # box: metres in the robot base frame
+    ok = (isinstance(v, dict) and set(v) == {"x", "y", "z"}
+          and all(isinstance(v[a], list) and len(v[a]) == 2 and all(_number(c) for c in v[a])
+                  and v[a][0] < v[a][1] for a in "xyz"))
+    if not ok:
+        problems.append(Problem(where, "workspace.box is {x: [lo, hi], y: [lo, hi], z: [lo, hi]} "
+                                       f"in metres (base frame) with lo < hi; got {v!r}"))
+    if not has_pose:
+        problems.append(Problem(where, "workspace.box needs cam_to_base: a metric box is in the "
+                                       "robot base frame, which only a declared camera pose "
+                                       "defines (add cam_to_base, 16 numbers row-major, or use "
+                                       "workspace polygon, box_px or mask)"))
+    if not ok or not has_pose:
+        return None
+    return ("box", tuple((float(v[a][0]), float(v[a][1])) for a in "xyz")), None
+
+
 def _capture_source(name: str, cfg: dict, spec: CatalogSpec, allow_outside: bool) -> None:
-    """Real frames. Only what can be checked without reading the frames is checked here; a frame
-    whose files turn out unreadable or whose depth convention is missing is quarantined."""
+    """Real frames. Only what can be checked without reading the frames is checked here (every
+    problem of the source is reported); a frame whose files turn out unreadable or whose depth
+    convention is missing is quarantined."""
     where = f"sources.{name}"
     problems = spec.problems
+    n_before = len(problems)
     for k in sorted(set(cfg) - _CAPTURE_KEYS):
         problems.append(Problem(where, f"unknown key {k!r} (known: {', '.join(sorted(_CAPTURE_KEYS))})"))
     fmt = cfg.get("format")
-    if fmt not in ("npz", "png"):
-        problems.append(Problem(where, f"format must be npz or png; got {fmt!r}"))
+    if fmt not in _CAPTURE_FORMATS:
+        problems.append(Problem(where, f"format must be npz, png or npy; got {fmt!r}"))
         return
     capture: dict[str, Any] = {"format": fmt}
     if "camera" in cfg:
         cp = _resolve(spec.root, str(cfg["camera"]), spec.root, allow_outside, where, problems)
-        if cp is None:
-            return
-        try:
-            from graspforge.stages.captures import parse_camera_json
+        if cp is not None:
+            try:
+                from graspforge.stages.captures import parse_camera_json
 
-            K, units = parse_camera_json(json.loads(cp.read_text()))
-            capture["K"] = tuple(float(x) for x in np.asarray(K, dtype=float).reshape(9))
-            if units is not None:
-                capture["depth_units_per_meter"] = float(units)
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            problems.append(Problem(where, f"cannot read camera file {cfg['camera']!r}: {exc}"))
-            return
+                K, units = parse_camera_json(json.loads(cp.read_text()))
+                capture["K"] = tuple(float(x) for x in np.asarray(K, dtype=float).reshape(9))
+                if units is not None and fmt != "npy":  # npy depth is float metres
+                    capture["depth_units_per_meter"] = float(units)
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                problems.append(Problem(where, f"cannot read camera file {cfg['camera']!r}: {exc}"))
     if "intrinsics" in cfg:
         k = cfg["intrinsics"]
         try:
@@ -386,23 +543,26 @@ def _capture_source(name: str, cfg: dict, spec: CatalogSpec, allow_outside: bool
                             0.0, 0.0, 1.0)
         except (KeyError, TypeError, ValueError):
             problems.append(Problem(where, "intrinsics needs numbers fx, fy, cx, cy"))
-            return
+    if fmt == "npy" and "camera" not in cfg and "intrinsics" not in cfg:
+        problems.append(Problem(where, "format npy needs the depth image's intrinsics: add camera: "
+                                       "<CAMERA.json> or intrinsics: {fx, fy, cx, cy}"))
     if "depth_units_per_meter" in cfg:
         dupm = cfg["depth_units_per_meter"]
         if isinstance(dupm, bool) or not isinstance(dupm, (int, float)) or not (np.isfinite(dupm) and dupm > 0):
             problems.append(Problem(where, f"depth_units_per_meter must be a positive number; got {dupm!r}"))
-            return
-        capture["depth_units_per_meter"] = float(dupm)
-    if fmt == "npz":
+        else:
+            capture["depth_units_per_meter"] = float(dupm)
+    if fmt in ("npz", "npy"):
         units = cfg.get("depth_units")
         if units is not None and units != "m":
-            problems.append(Problem(where, "npz depth must be in metres (depth_units: m)"))
-            return
-        if units == "m":
+            problems.append(Problem(where, f"{fmt} depth must be in metres (depth_units: m)"))
+        elif units == "m":
             capture["depth_units_per_meter"] = 1.0
         capture.setdefault("invalid", cfg.get("invalid", "nan"))
     else:
         capture["invalid"] = cfg.get("invalid", "zero")
+    if capture["invalid"] not in ("nan", "zero"):
+        problems.append(Problem(where, f"invalid must be nan or zero; got {capture['invalid']!r}"))
     if "cam_to_base" in cfg:
         try:
             t = np.asarray(cfg["cam_to_base"], dtype=float).reshape(-1)
@@ -410,42 +570,99 @@ def _capture_source(name: str, cfg: dict, spec: CatalogSpec, allow_outside: bool
             t = np.zeros(0)
         if t.size != 16 or not np.isfinite(t).all():
             problems.append(Problem(where, "cam_to_base is 16 numbers (a row-major 4x4 transform)"))
-            return
-        capture["cam_to_base"] = tuple(map(float, t))
-    pattern = cfg.get("glob" if fmt == "npz" else "depth")
-    if not isinstance(pattern, str):
-        problems.append(Problem(where, ("glob" if fmt == "npz" else "depth")
-                                + " is required (a pattern relative to the catalog root)"))
-        return
+        else:
+            capture["cam_to_base"] = tuple(map(float, t))
+    pkey = "glob" if fmt == "npz" else "depth"
+    pattern = cfg.get(pkey)
+    if not isinstance(pattern, str) or not pattern:
+        problems.append(Problem(where, f"{pkey} is required (a pattern relative to the catalog root)"))
+        pattern = None
+    elif Path(pattern).is_absolute() and not allow_outside:
+        problems.append(Problem(where, f"{pkey} {pattern!r} is absolute: make it relative to the root"))
+    elif not allow_outside and not _inside(spec.root / _static_prefix(pattern), spec.root):
+        problems.append(Problem(where, f"{pkey} {pattern!r} leaves the catalog root {spec.root} "
+                                       "(set allow_outside_root: true if that is intended)"))
     template = cfg.get("id", "{source}-{stem}")
-    if not _template(where, template, {"source", "stem", "parent", "name"}, problems):
-        return
+    if not isinstance(template, str):
+        problems.append(Problem(where, f"id template must be a string; got {template!r}"))
+    else:
+        _template(where, template, {"source", "stem", "parent", "name"}, problems)
+    # per-frame files: role -> template
+    templates: dict[str, str] = {}
     color_t = cfg.get("color")
-    if fmt == "png" and (not isinstance(color_t, str)
-                         or not _template(where, color_t, {"dir", "stem", "name"}, problems)):
-        if not isinstance(color_t, str):
-            problems.append(Problem(where, "color is required for png captures, e.g. \"{dir}/{stem}.jpg\""))
+    if fmt in ("png", "npy"):
+        if not isinstance(color_t, str) or not color_t:
+            problems.append(Problem(where, f"color is required for {fmt} captures, e.g. "
+                                           "\"{dir}/{stem}.jpg\""))
+        elif _template(where, color_t, _FILE_FIELDS, problems):
+            templates["color"] = color_t
+    elif "color" in cfg:
+        problems.append(Problem(where, "color is for png and npy captures (an npz holds its colour)"))
+    if "workspace" in cfg:
+        got = _capture_workspace(where, cfg["workspace"], "cam_to_base" in cfg, problems)
+        if got is not None:
+            capture["workspace"], mask_t = got
+            if mask_t is not None:
+                templates["workspace_mask"] = mask_t
+    if "masks" in cfg:
+        mt = cfg["masks"]
+        if not isinstance(mt, str) or not mt:
+            problems.append(Problem(where, "masks is a template of the per-frame object mask image "
+                                           "(non-zero = object), e.g. \"{dir}/segmask_{match}.png\""))
+        elif _template(where, mt, _FILE_FIELDS, problems):
+            templates["masks"] = mt
+            capture["masks"] = "segmask"
+    if "{match}" in "".join(templates.values()) and pattern is not None and not _single_star(pattern):
+        problems.append(Problem(where, f"{{match}} needs the {pkey} glob's file name to hold exactly "
+                                       f"one '*' (and no ? or [...]); got {pattern!r}"))
+    if len(problems) > n_before or pattern is None:
+        return
+    try:
+        from graspforge.stages.captures import CaptureSpec
+
+        CaptureSpec(**capture)
+    except ValueError as exc:  # a combination the loader would refuse
+        problems.append(Problem(where, str(exc)))
         return
     files = sorted(Path(p) for p in _glob.glob(str(spec.root / pattern), recursive=True) if Path(p).is_file())
     if not files:
         problems.append(Problem(where, f"{pattern!r} matches no file under {spec.root}"))
         return
+    roles = ("npz",) if fmt == "npz" else ("color", "depth")
+    roles += tuple(r for r in ("workspace_mask", "masks") if r in templates)
+    what = {"color": "colour file", "workspace_mask": "workspace mask", "masks": "object mask"}
+    key = {"color": "color", "workspace_mask": "workspace.mask", "masks": "masks"}
     for p in files:
         if not allow_outside and not _inside(p, spec.root):
             problems.append(Problem(where, f"{p} resolves outside the catalog root (a symlink?)"))
             continue
         rel = str(p.resolve().relative_to(spec.root.resolve())) if _inside(p, spec.root) else str(p)
         fid = template.format(source=name, stem=p.stem, parent=p.parent.name, name=p.name)
-        if fmt == "npz":
-            paths, rels = (str(p.resolve()),), (rel,)
-        else:
-            crel = color_t.format(dir=str(Path(rel).parent), stem=p.stem, name=p.name)
-            cp = _resolve(spec.root, crel, spec.root, allow_outside, where, problems)
-            if cp is None:
+        fields = {"dir": str(Path(rel).parent), "stem": p.stem, "name": p.name,
+                  "match": _glob_match(pattern, p.name) or ""}
+        paths, rels, ok = [], [], True
+        for role in roles:
+            if role in ("npz", "depth"):
+                paths.append(str(p.resolve()))
+                rels.append(rel)
                 continue
-            paths, rels = (str(cp.resolve()), str(p.resolve())), (crel, rel)
-        spec.frames.append(FrameEntry(entry_id=fid, source=name, format=fmt, paths=paths,
-                                      rel_paths=rels, capture=tuple(sorted(capture.items()))))
+            frel = templates[role].format(**fields)
+            fp = _resolve(spec.root, frel, spec.root, allow_outside, where, problems)
+            if fp is None:
+                ok = False
+                continue
+            if not fp.is_file():
+                problems.append(Problem(where, f"{what[role]} {frel!r} (for {rel}) does not exist: "
+                                               f"check the {key[role]} template or add the file"))
+                ok = False
+                continue
+            paths.append(str(fp.resolve()))
+            rels.append(frel)
+        if not ok:
+            continue
+        spec.frames.append(FrameEntry(entry_id=fid, source=name, format=fmt, paths=tuple(paths),
+                                      rel_paths=tuple(rels), capture=tuple(sorted(capture.items())),
+                                      roles=roles, workspace=capture.get("workspace")))
 
 
 def _scene_source(name: str, cfg: dict, spec: CatalogSpec, allow_outside: bool) -> None:
@@ -627,6 +844,15 @@ def read_catalog(path: str | Path) -> CatalogSpec:
     return spec
 
 
+def _entry_row(e: MeshEntry | FrameEntry) -> dict[str, Any]:
+    """An entry as a table row; a frame's nested settings as JSON text (one Arrow type)."""
+    row = dataclasses.asdict(e)
+    if isinstance(e, FrameEntry):
+        row["capture"] = json.dumps(dict(e.capture))
+        row["workspace"] = None if e.workspace is None else json.dumps(e.workspace)
+    return row
+
+
 class Catalog:
     """What analysts use: the catalog's sources and the store's committed datasets.
 
@@ -740,7 +966,7 @@ class Catalog:
             table = self.store.read_dataset(name, ds[name], filters=filters, columns=columns)
             return table.to_pandas() if as_pandas and isinstance(table, pa.Table) else table
         if self.spec is not None and name in self.spec.raw.get("sources", {}):
-            rows = [dataclasses.asdict(e) for e in [*self.spec.meshes, *self.spec.frames] if e.source == name]
+            rows = [_entry_row(e) for e in [*self.spec.meshes, *self.spec.frames] if e.source == name]
             table = pa.Table.from_pylist(rows) if rows else pa.table({})
             return table.to_pandas() if as_pandas else table
         raise KeyError(f"{name!r} is neither a committed dataset nor a catalog source; "

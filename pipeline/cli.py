@@ -72,6 +72,17 @@ def _summary(store_root: str, result) -> str:
         lines.append(f"  frames       {rows('frames')}")
         lines.append(f"  candidates   {rows('candidates')}  ({len(_descriptor_names())} descriptors, "
                      f"{result.manifest['params'].get('replicas', {}).get('n_replicas', '?')} replicas each)")
+    if "frame_diagnostics" in cur and rows("frame_diagnostics"):
+        t = store.read_dataset("frame_diagnostics", cur["frame_diagnostics"],
+                               columns=["frame_id", "candidates", "flagged", "reason"]).to_pylist()
+        bad = [r for r in t if r["flagged"]]
+        lines.append(f"  few cands    {len(bad)} of {len(t)} frame(s) below min_candidates"
+                     + (":" if bad else ""))
+        for r in bad[:10]:
+            lines.append(f"    - {r['frame_id']} ({r['candidates']}): {r['reason']}")
+        if len(bad) > 10:
+            lines.append(f"    … {len(bad) - 10} more: graspforge query --store {store_root} "
+                         "\"SELECT frame_id, candidates, reason FROM frame_diagnostics WHERE flagged\"")
     if "candidate_labels" in cur and rows("candidate_labels"):
         t = store.read_dataset("candidate_labels", cur["candidate_labels"], columns=["feasible"])
         share = pc.mean(pc.cast(t["feasible"], "int8")).as_py()

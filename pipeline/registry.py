@@ -255,17 +255,22 @@ def _frames(ctx: UnitContext) -> UnitOutput:
         frame = render_scene(meshes, scene_id=e.entry_id, params=RenderParams(**dict(e.render)),
                              rng=ctx.rng, poses=ctx.scene_poses())
     else:
-        from graspforge.stages.captures import CaptureSpec, load_npz_frame, load_png_frame
+        from graspforge.stages.captures import CaptureSpec, load_frame
 
         spec = CaptureSpec(**dict(e.capture))
-        if e.format == "npz":
-            frame = load_npz_frame(_read(e.paths[0], e.rel_paths[0]), frame_id=e.entry_id, spec=spec,
-                                   rng=ctx.rng)
-        else:
-            frame = load_png_frame(_read(e.paths[0], e.rel_paths[0]), _read(e.paths[1], e.rel_paths[1]),
-                                   frame_id=e.entry_id, spec=spec, rng=ctx.rng)
+        files = {role: _read(path, rel) for role, path, rel in zip(e.roles, e.paths, e.rel_paths)}
+        frame = load_frame(files, frame_id=e.entry_id, spec=spec, rng=ctx.rng)
+    frame = _with_support(frame, ctx)
     row, arrays = frame_record(frame, source=e.source, kind=e.kind)
     return UnitOutput(table=pa.Table.from_pylist([row], schema=schemas.FRAMES.schema), arrays=arrays)
+
+
+def _with_support(frame, ctx: UnitContext):
+    from graspforge.stages.support import frame_with_support
+
+    # a stream of its own: the render's and the loader's draws stay what they were
+    rng = np.random.Generator(np.random.PCG64(ctx.rng.bit_generator.seed_seq.spawn(1)[0]))
+    return frame_with_support(frame, ctx.params, rng, kind=ctx.entry.kind)
 
 
 def _candidates(ctx: UnitContext) -> UnitOutput:
@@ -295,6 +300,16 @@ def _replicas(ctx: UnitContext) -> UnitOutput:
     return UnitOutput(table=table, arrays={"candidate_id": ids, "values": values})
 
 
+def _frame_diagnostics(ctx: UnitContext) -> UnitOutput:
+    from graspforge.stages.diagnostics import diagnose_frame
+
+    e = ctx.entry
+    return UnitOutput(table=diagnose_frame(ctx.frame(), ctx.load_table("candidates"),
+                                           params=ctx.params,
+                                           candidate_params=ctx.stage_params["candidates"],
+                                           source=e.source, kind=e.kind))
+
+
 def _candidate_labels(ctx: UnitContext) -> UnitOutput:
     from graspforge.stages.candidate_labels import label_candidates
 
@@ -311,18 +326,16 @@ def _params_types() -> dict[str, type]:
     from graspforge.stages.candidate_labels import LabelParams
     from graspforge.stages.candidates import CandidateParams
     from graspforge.stages.descriptors import DescriptorParams
+    from graspforge.stages.diagnostics import DiagnosticsParams
     from graspforge.stages.render import PoseParams
     from graspforge.stages.replicas import ReplicaParams
+    from graspforge.stages.support import SupportParams
 
     return {"objects": ObjectParams, "grasps": GraspParams, "robustness": RobustnessParams,
-            "patches": PatchParams, "patch_pairs": PatchParams, "poses": PoseParams, "frames": _NoParams,
+            "patches": PatchParams, "patch_pairs": PatchParams, "poses": PoseParams, "frames": SupportParams,
             "candidates": CandidateParams, "descriptors": DescriptorParams,
-            "replicas": ReplicaParams, "candidate_labels": LabelParams}
-
-
-@dataclass(frozen=True)
-class _NoParams:
-    """No parameters: ``frames`` takes its settings from each source (they are in the entry)."""
+            "replicas": ReplicaParams, "candidate_labels": LabelParams,
+            "frame_diagnostics": DiagnosticsParams}
 
 
 def _make_stages() -> dict[str, Stage]:
@@ -340,10 +353,14 @@ def _make_stages() -> dict[str, Stage]:
     ]
     fk = FRAME_KINDS
     st += [
-        Stage("frames", _frames, (), ("frames",), p["frames"], version=1, per="frame", kinds=fk,
+        # the source's settings are in the entry; the params are those of the support surface
+        Stage("frames", _frames, (), ("frames",), p["frames"], version=2, per="frame", kinds=fk,
               scene_objects=True),
-        Stage("candidates", _candidates, ("frames",), ("candidates",), p["candidates"], version=2,
+        Stage("candidates", _candidates, ("frames",), ("candidates",), p["candidates"], version=3,
               per="frame", kinds=fk),
+        # reads the candidates' params, so it chains on their unit key
+        Stage("frame_diagnostics", _frame_diagnostics, ("frames", "candidates"),
+              ("frame_diagnostics",), p["frame_diagnostics"], version=1, per="frame", kinds=fk),
         Stage("descriptors", _descriptors, ("frames", "candidates"), ("descriptors",),
               p["descriptors"], version=1, per="frame", kinds=fk, uses_gripper=True),
         # reads the descriptors' params, so it chains on their unit key

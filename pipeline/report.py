@@ -10,19 +10,30 @@ Sections (each only when the run has its data; otherwise the page says "not in t
 
 1. Run summary: id, catalog, seed, package versions, per-stage units/cached/computed/quarantined
    and median unit time, datasets written, quarantine.
-2. Scene classifier (``scene_predictions``, ``metrics`` path ``"scene"``, ``comparisons``,
+2. Frames (``frame_diagnostics``, ``frames``, ``candidates``, ``candidate_labels``; only when the run
+   has frames or frame diagnostics, and the later sections are numbered on): "look before you
+   read". The frames per source (count, flagged, median candidates) and every flagged frame with
+   its reason (at most 50, then the ``graspforge query`` that lists them all); then a gallery: per
+   chosen frame (:func:`select_gallery_frames`: all up to 8, else a sample per source and the 4
+   worst) the colour image with the support-surface inliers tinted, the workspace outline and
+   every candidate as a segment along its closing axis, as long as its jaw opening in pixels
+   (``opening * fx / z``), coloured by score or, on rendered scenes with ``candidate_labels``,
+   by feasibility. Images are strided to at most 640 columns and saved as 256-colour PNGs
+   (about 50–120 kB each).
+3. Scene classifier (``scene_predictions``, ``metrics`` path ``"scene"``, ``comparisons``,
    ``acceptance``): metric table with 95 % cluster-bootstrap intervals, ROC and PR curves of all
    models, reliability diagram (``forest_uncalibrated`` vs ``forest``, 10 equal-width bins as in
    :func:`graspforge.stages.statistics.ece`), coverage and accepted precision against the
    acceptance threshold with the acceptance table's Wilson intervals, paired comparisons.
-3. Latency per scene: ECDF of ``features_s + forest_s`` from ``manifest["latency"]["scene_seconds"]``
+4. Latency per scene: ECDF of ``features_s + forest_s`` from ``manifest["latency"]["scene_seconds"]``
    with p50/p90/p99.
-4. Robustness per perturbation condition: ``metrics`` rows of the calibrated forest
+5. Robustness per perturbation condition: ``metrics`` rows of the calibrated forest
    (``params.evaluation.replica_model``, default ``"forest"``) with ``condition != "clean"``, from
    path ``"scene_replicas"`` (what stages/evaluation.py writes) or else path ``"scene"``; the clean
    row is shown beside them as the reference.
-5. Patch-pair regression (``pfc_predictions``, ``metrics`` path ``"pfc"``): MAE and weighted AUC
+6. Patch-pair regression (``pfc_predictions``, ``metrics`` path ``"pfc"``): MAE and weighted AUC
    per model next to the figures of papers/003, residuals of the forest, prediction timing.
+7. Feature screening (``feature_selection``, ``subset_curve``): pool contraction, J(k), CPI.
 
 Documented choices
 ------------------
@@ -50,7 +61,7 @@ import numpy as np
 
 from .store import Store, atomic_write_bytes
 
-__all__ = ["build_report", "ReportError", "PAPER_PFC"]
+__all__ = ["build_report", "ReportError", "PAPER_PFC", "select_gallery_frames", "candidate_segments"]
 
 # papers/003 (Dex-Net 1.0) figures of the patch-pair regression, for context (METHODS A5)
 PAPER_PFC = {
@@ -196,14 +207,58 @@ def _new_figure(w: float, h: float):
     return fig
 
 
-def _img(fig, name: str, alt: str, caption: str) -> str:
+def _img(fig, name: str, alt: str, caption: str, palette: bool = False) -> str:
+    """The figure as an embedded PNG. ``palette``: 256 colours (photographs: a third of the bytes)."""
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=_DPI, metadata={"Software": None})
+    if palette:
+        fig.canvas.draw()
+        _palette_png(np.asarray(fig.canvas.buffer_rgba())[..., :3], buf)
+    else:
+        fig.savefig(buf, format="png", dpi=_DPI, metadata={"Software": None})
     data = base64.b64encode(buf.getvalue()).decode("ascii")
     width = int(round(fig.get_figwidth() * _DPI))
     return (f'<figure style="width:{width}px"><img width="{width}" src="data:image/png;base64,{data}" '
             f'alt="{_e(alt)}" data-figure="{_e(name)}">'
             f"<figcaption>{caption}</figcaption></figure>")
+
+
+_PALETTE_MAX_BYTES = 150_000
+
+
+def _palette_png(rgb: np.ndarray, buf, reserved: int = 72, max_bytes: int = _PALETTE_MAX_BYTES) -> None:
+    """``rgb`` as a palette PNG of at most 256 colours: ``256 - reserved`` fitted to the image
+    (median cut) and ``reserved`` fixed ones (viridis, black, white, the feasibility colours, grey
+    levels), so that a colour bar or a thin line keeps its colours while a photograph takes the
+    rest. Above ``max_bytes`` the fitted part is halved (184, 92, 46 colours) until it fits."""
+    from matplotlib import colormaps
+    from PIL import Image
+    from scipy.spatial import cKDTree
+
+    img = Image.fromarray(np.ascontiguousarray(rgb, dtype=np.uint8))
+    fixed = [(0, 0, 0), (255, 255, 255), (44, 160, 44), (214, 39, 40), (189, 189, 189), (160, 0, 0),
+             (255, 102, 219)]  # black, white, feasible, infeasible, unlabelled, flagged, support swatch
+    fixed += [tuple(int(255 * g) for g in (t, t, t)) for t in np.linspace(0.1, 0.9, 9)]
+    vir = colormaps["viridis"](np.linspace(0.0, 1.0, reserved - len(fixed)))[:, :3]
+    fixed += [tuple(int(round(255 * c)) for c in col) for col in vir]
+    # every distinct pixel colour once: its nearest palette colour is found exactly (PIL's own
+    # mapping onto a given palette works at reduced precision and turns white off-white)
+    flat = rgb.reshape(-1, 3).astype(np.int32)
+    key = (flat[:, 0] << 16) | (flat[:, 1] << 8) | flat[:, 2]
+    uniq, inverse = np.unique(key, return_inverse=True)
+    ucol = np.stack([(uniq >> 16) & 255, (uniq >> 8) & 255, uniq & 255], axis=1).astype(np.float64)
+    n_fit = 256 - reserved
+    while True:
+        fitted = img.quantize(n_fit, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
+        pal = [tuple(fitted.getpalette()[3 * i:3 * i + 3]) for i in range(n_fit)] + fixed[:reserved]
+        _, nearest = cKDTree(np.asarray(pal, dtype=np.float64)).query(ucol)
+        out = Image.fromarray(nearest.astype(np.uint8)[inverse.reshape(-1)].reshape(rgb.shape[:2]), mode="P")
+        out.putpalette([c for col in pal for c in col])
+        data = io.BytesIO()
+        out.save(data, format="PNG", optimize=True)
+        if data.tell() <= max_bytes or n_fit <= 46:
+            buf.write(data.getvalue())
+            return
+        n_fit //= 2
 
 
 def _thin(x: np.ndarray, y: np.ndarray, n: int = _MAX_CURVE) -> tuple[np.ndarray, np.ndarray]:
@@ -244,6 +299,19 @@ class _Run:
                 data = data["index"]
             self._cache[name] = data.to_pandas()
         return self._cache[name]
+
+    def rows(self, name: str, filters: Any = None, columns: list[str] | None = None):
+        """Some rows of a table dataset (pyarrow filters), not cached; None when not written."""
+        if name not in self.outputs:
+            return None
+        return self.store.read_dataset(name, self.outputs[name], filters=filters, columns=columns).to_pandas()
+
+    def arrays(self, name: str):
+        """The Zarr group of an array dataset (opened once, read lazily)."""
+        key = f"{name}:arrays"
+        if key not in self._cache:
+            self._cache[key] = self.store.read_dataset(name, self.outputs[name])["arrays"]
+        return self._cache[key]
 
     def metrics(self, path: str):
         m = self.table("metrics")
@@ -342,6 +410,334 @@ def _summary(run: _Run) -> str:
         if len(q) > 25:
             out.append(f'<p class="note">… {len(q) - 25} more in the run\'s <code>quarantine</code> dataset.</p>')
     return "".join(out)
+
+
+# --- frames: diagnostics and a gallery ("look before you read") ---------------------------------
+
+_GALLERY_ALL = 8  # every frame is shown up to this many
+_GALLERY_PER_SOURCE = 2
+_GALLERY_SAMPLE = 6
+_GALLERY_WORST = 4
+_FLAGGED_SHOWN = 50
+_GALLERY_WIDTH_IN = 5.0  # 500 px at 100 dpi
+_GALLERY_MAX_COLS = 640  # images are strided down to at most this many columns before plotting
+_SUPPORT_RGBA = (1.0, 0.0, 0.85, 0.30)  # magenta: rare in tabletop scenes
+_WORKSPACE_COLOR = "white"
+_FEASIBLE, _INFEASIBLE, _UNLABELLED = "#2ca02c", "#d62728", "#bdbdbd"
+_FLAGGED_QUERY = "SELECT frame_id, candidates, reason FROM frame_diagnostics WHERE flagged"
+
+
+def _missing(x: Any) -> bool:
+    import pandas as pd
+
+    try:
+        return x is None or bool(pd.isna(x))
+    except (TypeError, ValueError):  # arrays and lists are values, not missing
+        return False
+
+
+def _truthy(x: Any) -> bool:
+    return not _missing(x) and bool(x)
+
+
+def select_gallery_frames(frames, diagnostics=None, *, all_up_to: int = _GALLERY_ALL,
+                          per_source: int = _GALLERY_PER_SOURCE, sample: int = _GALLERY_SAMPLE,
+                          worst: int = _GALLERY_WORST) -> list[tuple[str, str]]:
+    """The frames the report's gallery draws, each with why: ``[(frame_id, label), ...]``.
+
+    Parameters
+    ----------
+    frames : pandas.DataFrame
+        The ``frames`` index: columns ``frame_id`` and ``source``.
+    diagnostics : pandas.DataFrame, optional
+        ``frame_diagnostics`` rows (``frame_id``, ``flagged``, ``candidates``,
+        ``passing_lines``); without them there are no "worst" frames.
+    all_up_to, per_source, sample, worst : int
+        Every frame (label ``"all"``, in frame_id order) when there are at most ``all_up_to``.
+        Otherwise the ``worst`` worst frames by the diagnostics (label ``"worst"``: flagged
+        first, then fewest candidates, then fewest passing lines, then frame_id), and a
+        deterministic sample of the others (label ``"sample"``): the first ``per_source``
+        frames of every source in frame_id order, taken in turn across the sources (every
+        source's first frame before any second one) until there are ``sample``; the sample
+        comes first, in (source, frame_id) order, then the worst frames, worst first.
+
+    Returns
+    -------
+    list of (str, str)
+        No frame twice; the same inputs always give the same list.
+    """
+    source: dict[str, str] = {}
+    srcs = frames["source"] if "source" in frames else [""] * len(frames)
+    for f, s in zip(frames["frame_id"], srcs):
+        source.setdefault(str(f), "" if _missing(s) else str(s))
+    if len(source) <= all_up_to:
+        return [(f, "all") for f in sorted(source)]
+    picked_worst: list[str] = []
+    if diagnostics is not None and len(diagnostics) and worst > 0:
+        keys: dict[str, tuple] = {}
+        for r in diagnostics.to_dict("records"):
+            f = str(r.get("frame_id"))
+            if f in source and f not in keys:
+                keys[f] = (0 if _truthy(r.get("flagged")) else 1,
+                           float(r["candidates"]) if _isnum(r.get("candidates")) else math.inf,
+                           float(r["passing_lines"]) if _isnum(r.get("passing_lines")) else math.inf, f)
+        picked_worst = [k[-1] for k in sorted(keys.values())[:worst]]
+    by_source: dict[str, list[str]] = {}
+    for f in sorted(set(source) - set(picked_worst)):
+        by_source.setdefault(source[f], []).append(f)
+    picked: list[str] = []
+    for rank in range(per_source):
+        for s in sorted(by_source):
+            if rank < len(by_source[s]) and len(picked) < sample:
+                picked.append(by_source[s][rank])
+    picked.sort(key=lambda f: (source[f], f))
+    return [(f, "sample") for f in picked] + [(f, "worst") for f in picked_worst]
+
+
+def candidate_segments(u, v, angle, opening, depth, fx) -> np.ndarray:
+    """Image segments of grasp candidates, ``(n, 2, 2)``: ``[[x0, y0], [x1, y1]]`` per candidate.
+
+    Centred on the pixel ``(u, v)``, along the closing axis ``(cos angle, sin angle)`` (pixel
+    coordinates: x right, y down), as long as the jaw opening projected at the centre's depth:
+    ``opening * fx / depth`` pixels. Where that length is undefined (no depth, no ``fx``) the
+    segment has length 0 (the centre dot alone).
+    """
+    u, v, angle = (np.asarray(a, dtype=np.float64) for a in (u, v, angle))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        half = 0.5 * np.asarray(opening, dtype=np.float64) * float(fx) / np.asarray(depth, dtype=np.float64)
+    half = np.where(np.isfinite(half) & (half > 0), half, 0.0)
+    dx, dy = half * np.cos(angle), half * np.sin(angle)
+    return np.stack([np.stack([u - dx, v - dy], axis=-1), np.stack([u + dx, v + dy], axis=-1)], axis=-2)
+
+
+def _median_text(values: list[float]) -> str:
+    return f"{float(np.median(values)):g}" if values else "–"
+
+
+def _diagnostics_tables(run: _Run, diag) -> str:
+    recs = diag.to_dict("records")
+    if not recs:
+        return '<p class="absent">frame_diagnostics has no rows.</p>'
+    by: dict[str, list[dict]] = {}
+    for r in recs:
+        by.setdefault("–" if _missing(r.get("source")) else str(r["source"]), []).append(r)
+
+    def row(name: str, rs: list[dict]) -> list[Any]:
+        kinds = sorted({str(r["kind"]) for r in rs if not _missing(r.get("kind"))})
+        cands = [float(r["candidates"]) for r in rs if _isnum(r.get("candidates"))]
+        return [name, ", ".join(kinds) or "–", len(rs), sum(_truthy(r.get("flagged")) for r in rs),
+                _median_text(cands)]
+
+    rows = [row(s, by[s]) for s in sorted(by)]
+    if len(by) > 1:
+        rows.append(row("all sources", recs))
+    flagged = sorted((r for r in recs if _truthy(r.get("flagged"))), key=lambda r: str(r.get("frame_id")))
+    mins = sorted({int(r["min_candidates"]) for r in recs if _isnum(r.get("min_candidates"))})
+    rule = f"fewer than {' / '.join(map(str, mins))} candidates" if mins else "fewer than min_candidates"
+    out = ['<div id="frames-by-source">',
+           _table(["source", "kind", "frames", "flagged", "median candidates"], rows, num_cols={2, 3, 4}),
+           "</div>", f"<h4>Flagged frames: {len(flagged)} of {len(recs)} ({_e(rule)})</h4>"]
+    if not flagged:
+        out.append("<p>No frame is flagged.</p>")
+        return "".join(out)
+    shown = [[r.get("frame_id"), int(r["candidates"]) if _isnum(r.get("candidates")) else "–",
+              "–" if _missing(r.get("reason")) else r["reason"]] for r in flagged[:_FLAGGED_SHOWN]]
+    out += ['<div id="flagged-frames">', _table(["frame", "candidates", "reason"], shown, num_cols={1}),
+            "</div>"]
+    if len(flagged) > _FLAGGED_SHOWN:
+        store = run.manifest.get("store", str(run.store.root))
+        out.append(f'<p class="note">… {len(flagged) - _FLAGGED_SHOWN} more: <code>graspforge query '
+                   f'--store {_e(store)} "{_e(_FLAGGED_QUERY)}"</code></p>')
+    return "".join(out)
+
+
+def _frames(run: _Run) -> str:
+    diag = run.table("frame_diagnostics")
+    out = ["<h3>Diagnostics</h3>",
+           _absent("Frame diagnostics (frame_diagnostics)") if diag is None else _diagnostics_tables(run, diag),
+           "<h3>Gallery</h3>"]
+    index = run.table("frames")
+    if index is None:
+        out.append(_absent("Frame images (frames)"))
+        return "".join(out)
+    if index.empty:
+        out.append('<p class="absent">The frames dataset has no rows.</p>')
+        return "".join(out)
+    chosen = select_gallery_frames(index, diag)
+    n = int(index["frame_id"].nunique())
+    if chosen and chosen[0][1] == "all":
+        out.append(f"<p>All {n} frame{'s' if n != 1 else ''}.</p>")
+    else:
+        ns = sum(lab == "sample" for _, lab in chosen)
+        nw = len(chosen) - ns
+        out.append(f"<p>{len(chosen)} of {n} frames: a sample of {ns} (the first {_GALLERY_PER_SOURCE} of "
+                   f"each source in frame_id order, taken in turn across sources, at most {_GALLERY_SAMPLE})"
+                   + (f" and the {nw} worst by the diagnostics (flagged first, then fewest candidates, then "
+                      "fewest passing lines)" if nw else " (no frame_diagnostics: no worst frames)") + ".</p>")
+    out.append(_gallery(run, index, diag, chosen))
+    return "".join(out)
+
+
+def _gallery(run: _Run, index, diag, chosen: list[tuple[str, str]]) -> str:
+    ids = [f for f, _ in chosen]
+    meta = {str(r["frame_id"]): r for r in index[index["frame_id"].isin(ids)].to_dict("records")}
+    dmeta = ({} if diag is None else
+             {str(r["frame_id"]): r for r in diag[diag["frame_id"].isin(ids)].to_dict("records")})
+    cands = run.rows("candidates", [("frame_id", "in", ids)])
+    rendered = sorted(f for f, r in meta.items() if r.get("kind") == "rendered")
+    feasible: dict[int, bool] | None = None
+    if rendered and run.has("candidate_labels"):
+        lab = run.rows("candidate_labels", [("frame_id", "in", rendered)], ["candidate_id", "feasible"])
+        feasible = {int(c): _truthy(v) for c, v in zip(lab["candidate_id"], lab["feasible"]) if not _missing(v)}
+    score_range = None
+    if cands is not None and "score" in cands and len(cands):
+        s = cands["score"].to_numpy(dtype=np.float64, na_value=np.nan)
+        s = s[np.isfinite(s)]
+        if s.size:
+            lo, hi = float(s.min()), float(s.max())
+            score_range = (lo, hi) if hi > lo else (lo - 0.5e-3, hi + 0.5e-3)
+    arrays = run.arrays("frames")
+    figs = []
+    for fid, label in chosen:
+        fc = None if cands is None else cands[cands["frame_id"] == fid]
+        try:
+            figs.append(_frame_figure(fid, label, meta.get(fid, {}), arrays[fid], fc, feasible,
+                                      dmeta.get(fid), score_range))
+        except Exception as exc:  # one unreadable frame never hides the others
+            figs.append(f'<p class="section-error">Frame {_e(fid)} could not be drawn: '
+                        f"{_e(type(exc).__name__)}: {_e(exc)}</p>")
+    note = ("" if cands is not None else
+            '<p class="absent">Candidates (candidates): not in this run; the frames are drawn without them.</p>')
+    return note + '<div class="gallery">' + "".join(figs) + "</div>"
+
+
+def _frame_figure(fid: str, label: str, meta: dict, arrays, cands, feasible: dict[int, bool] | None,
+                  diag: dict | None, score_range: tuple[float, float] | None) -> str:
+    import textwrap
+
+    from matplotlib import colormaps, patheffects
+    from matplotlib.collections import LineCollection
+    from matplotlib.colors import Normalize
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    names = set(arrays.keys())
+    if "color" in names:
+        full = np.asarray(arrays["color"][...])
+    elif "depth" in names:
+        full = np.asarray(arrays["depth"][...], dtype=np.float32)
+    else:
+        raise ValueError("the frame has neither a colour nor a depth image")
+    H, W = full.shape[:2]
+    step = max(1, math.ceil(W / _GALLERY_MAX_COLS))
+    img = full[::step, ::step]
+    h, w = img.shape[:2]
+    extent = (-0.5, w * step - 0.5, h * step - 0.5, -0.5)
+
+    n = 0 if cands is None else len(cands)
+    flagged = diag is not None and _truthy(diag.get("flagged"))
+    title = f"{fid} · {n} candidate{'s' if n != 1 else ''}"
+    if flagged:
+        reason = "" if _missing(diag.get("reason")) else str(diag["reason"])
+        title += "\n" + textwrap.fill(f"flagged: {reason}" if reason else "flagged", 80)
+    scored = n > 0 and not (meta.get("kind") == "rendered" and feasible is not None)
+    # image, title lines, the colour bar (score only) and the legend row
+    fig = _new_figure(_GALLERY_WIDTH_IN, _GALLERY_WIDTH_IN * h / w + 0.2 + 0.17 * (title.count("\n") + 1)
+                      + (0.55 if scored else 0.0) + 0.3)
+    ax = fig.add_subplot()
+    if img.ndim == 3:
+        ax.imshow(img, extent=extent, interpolation="antialiased")
+    else:  # depth only: grey levels, near = light
+        ax.imshow(np.where(np.isfinite(img), img, np.nan), extent=extent, cmap="gray_r",
+                  interpolation="antialiased")
+    halo = [patheffects.withStroke(linewidth=3.2, foreground="black")]
+    handles: list[Any] = []
+    if "support" in names:
+        sup = np.asarray(arrays["support"][...])[::step, ::step] > 0
+        if sup.any():
+            tint = np.zeros(sup.shape + (4,), dtype=np.float32)
+            tint[sup] = _SUPPORT_RGBA
+            ax.imshow(tint, extent=extent, interpolation="nearest")
+            handles.append(Patch(facecolor=_SUPPORT_RGBA[:3], alpha=0.6, edgecolor="none",
+                                 label="support inliers"))
+    if "workspace" in names:
+        ws = (np.asarray(arrays["workspace"][...])[::step, ::step] > 0).astype(np.float32)
+        if ws.min() < 0.5 < ws.max():
+            xs = np.arange(ws.shape[1]) * step + (step - 1) / 2
+            ys = np.arange(ws.shape[0]) * step + (step - 1) / 2
+            cs = ax.contour(xs, ys, ws, levels=[0.5], colors=_WORKSPACE_COLOR, linewidths=1.3)
+            cs.set_path_effects(halo)
+            handles.append(Line2D([], [], color=_WORKSPACE_COLOR, lw=1.3, path_effects=halo,
+                                  label="workspace outline"))
+        elif ws.max() > 0.5:
+            handles.append(Line2D([], [], color="none", label="workspace: whole image"))
+        else:
+            handles.append(Line2D([], [], color="none", label="workspace: empty"))
+
+    colour_by = None
+    if n:
+        u = cands["u"].to_numpy(dtype=np.float64)
+        v = cands["v"].to_numpy(dtype=np.float64)
+        ang = cands["angle"].to_numpy(dtype=np.float64) if "angle" in cands else np.zeros(n)
+        opening = cands["opening"].to_numpy(dtype=np.float64) if "opening" in cands else np.full(n, np.nan)
+        z = np.array([c[2] if c is not None and len(c) == 3 else np.nan for c in cands["center"]],
+                     dtype=np.float64) if "center" in cands else np.full(n, np.nan)
+        K = meta.get("K")
+        fx = float(K[0]) if K is not None and not _missing(K) and len(K) == 9 and _isnum(K[0]) else np.nan
+        segs = candidate_segments(u, v, ang, opening, z, fx)
+        ids = cands["candidate_id"].to_numpy() if "candidate_id" in cands else np.zeros(n, np.int64)
+        if not scored:
+            colour_by = "feasibility"
+            state = [feasible.get(int(i)) for i in ids]
+            colors = [_FEASIBLE if s is True else _INFEASIBLE if s is False else _UNLABELLED for s in state]
+            for col, lab, key in ((_FEASIBLE, "feasible", True), (_INFEASIBLE, "infeasible", False),
+                                  (_UNLABELLED, "unlabelled", None)):
+                k = sum(s is key for s in state)
+                if k or key is not None:
+                    handles.append(Line2D([], [], color=col, lw=2, marker="o", ms=4, mec="black",
+                                          path_effects=halo, label=f"{lab} ({k})"))
+        else:
+            colour_by = "score"
+            score = (cands["score"].to_numpy(dtype=np.float64, na_value=np.nan) if "score" in cands
+                     else np.full(n, np.nan))
+            lo, hi = score_range or (0.0, 1.0)
+            norm, cmap = Normalize(lo, hi), colormaps["viridis"]
+            colors = [cmap(norm(s)) if np.isfinite(s) else _UNLABELLED for s in score]
+        lc = LineCollection(segs, colors=colors, linewidths=1.8, zorder=3)
+        lc.set_path_effects(halo)
+        ax.add_collection(lc)
+        ax.scatter(u, v, s=16, c=colors, edgecolors="black", linewidths=0.6, zorder=4)
+        if colour_by == "score":
+            fig.colorbar(ScalarMappable(norm=norm, cmap=cmap), ax=ax, orientation="horizontal",
+                         fraction=0.05, pad=0.015, aspect=40, label="candidate score")
+    ax.set_xlim(-0.5, W - 0.5)
+    ax.set_ylim(H - 0.5, -0.5)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_title(title, fontsize=9, loc="left", color="#a00000" if flagged else "black")
+    if handles:
+        fig.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), 4), fontsize=7.5,
+                   frameon=False, handlelength=1.6, columnspacing=1.2)
+
+    kind = meta.get("kind") or "–"
+    bits = [f"<b>{_e(label)}</b>", f"{_e(meta.get('source') or '–')} ({_e(kind)})", f"{W}×{H} px"]
+    if step > 1:
+        bits.append(f"drawn at 1/{step}")
+    for key, name in (("support_inlier_share", "support"), ("workspace_share", "workspace")):
+        val = (diag or {}).get(key, meta.get(key))
+        if _isnum(val):
+            bits.append(f"{name} {float(val):.0%}")
+    if diag is not None and _isnum(diag.get("valid_depth_share")):
+        bits.append(f"valid depth {float(diag['valid_depth_share']):.0%}")
+    what = {"score": "coloured by score (one scale for the whole gallery)",
+            "feasibility": "green feasible, red infeasible (ground truth)"}.get(colour_by)
+    cap = (" · ".join(bits) + ". Magenta tint: support-surface inliers; white line: workspace outline "
+           f"({_e(meta.get('workspace_source') or '–')}); "
+           + (f"candidates: closing axis at the jaw opening, dot at the centre, {_e(what)}." if what
+              else "no candidates."))
+    return _img(fig, f"frame:{fid}", f"Frame {fid}: colour image, support inliers, workspace outline and "
+                f"{n} grasp candidates", cap, palette=True)
 
 
 # --- 2. scene classifier ---------------------------------------------------------------------
@@ -936,12 +1332,15 @@ def _cpi_vs_marginal(main, marginal) -> str:
 
 
 def _page(run: _Run) -> str:
-    sections = [("summary", "1. Run summary", lambda: _summary(run)),
-                ("scene", "2. Scene classifier", lambda: _scene(run)),
-                ("latency", "3. Latency per scene", lambda: _latency(run)),
-                ("robustness", "4. Robustness by perturbation condition", lambda: _robustness(run)),
-                ("pfc", "5. Patch-pair regression", lambda: _pfc(run)),
-                ("screening", "6. Feature screening", lambda: _screening(run))]
+    sections = [("summary", "Run summary", lambda: _summary(run))]
+    if run.has("frames") or run.has("frame_diagnostics"):  # a mesh-only run has no frames section
+        sections.append(("gallery", "Frames", lambda: _frames(run)))
+    sections += [("scene", "Scene classifier", lambda: _scene(run)),
+                 ("latency", "Latency per scene", lambda: _latency(run)),
+                 ("robustness", "Robustness by perturbation condition", lambda: _robustness(run)),
+                 ("pfc", "Patch-pair regression", lambda: _pfc(run)),
+                 ("screening", "Feature screening", lambda: _screening(run))]
+    sections = [(a, f"{i}. {t}", f) for i, (a, t, f) in enumerate(sections, 1)]
     body = "".join(_section(a, t, f) for a, t, f in sections)
     nav = "".join(f'<a href="#{a}">{_e(t)}</a>' for a, t, _ in sections)
     made = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")

@@ -277,7 +277,7 @@ def _execute(plan: Plan, store: Store, client: Any, opts: RunOptions) -> dict[st
                                 plan.params[s.name], plan.seed, str(store.root),
                                 {e: plan.fingerprints[e] for e in needed}, plan.grasp_sources,
                                 *deps, gripper=plan.gripper if s.uses_gripper else None,
-                                stage_params=stage_params if s.name == "replicas" else None,
+                                stage_params=stage_params if s.name in ("replicas", "frame_diagnostics") else None,
                                 key=f"{s.name}-b{b}-{digest([u.key for u in units])[:12]}",
                                 pure=False, retries=2)
             futures[(s.name, b)] = fut

@@ -28,6 +28,7 @@ __all__ = [
     "STABLE_POSES",
     "FRAMES",
     "CANDIDATES",
+    "FRAME_DIAGNOSTICS",
     "DESCRIPTORS",
     "REPLICAS",
     "REPLICA_PARAMS",
@@ -249,7 +250,7 @@ MAT3 = pa.list_(pa.float64(), 9)   # row-major 3x3 matrix
 
 FRAMES = DatasetSpec(
     name="frames",
-    version="1.0",
+    version="1.1",
     format="zarr",
     description="One row per RGB-D frame, real or rendered (METHODS B1); images in frames.zarr/<frame_id>/.",
     schema=pa.schema(
@@ -266,20 +267,32 @@ FRAMES = DatasetSpec(
             ("object_ids", pa.list_(pa.string())),  # rendered: objects in mask order (mask k -> k-1)
             ("object_poses", pa.list_(MAT4)),  # object -> base
             ("reflective", pa.list_(pa.bool_())),
-            # rendered: table_z, bin centre x y, bin inner x y, bin height, bin wall (m); null if unknown
-            ("layout", pa.list_(pa.float64(), 7)),
+            # rendered: table_z, bin centre x y, bin inner x y, bin height (0: no bin), bin wall (m),
+            # then with a distractor 6 more: kind (1 turntable, 2 robot base), centre x y, size x y,
+            # height (m); 7 or 13 numbers; null if unknown
+            ("layout", pa.list_(pa.float64())),
+            # the surface the objects rest on, camera frame: n·p + d = 0, n toward the camera; null: none found
+            ("support_plane", pa.list_(pa.float64(), 4)),
+            ("support_inlier_share", pa.float64()),  # share of valid-depth pixels on the support plane
+            ("workspace_share", pa.float64()),  # share of the image inside the workspace
+            ("workspace_source", pa.string()),  # auto, mask, polygon, box_px, box
+            ("masks_source", pa.string()),  # render, segmask; null without masks
+            ("pose_source", pa.string()),  # declared, support (estimated from the support plane), render
+            ("color_resampled", pa.string()),  # "WxH->WxH" when colour was resampled to the depth grid
         ]
     ),
     arrays=(
         ArraySpec("color", "uint8", ("H", "W", 3), "RGB"),
         ArraySpec("depth", "float32", ("H", "W"), "camera-frame z, m, NaN invalid"),
-        ArraySpec("masks", "int16", ("H", "W"), "0 background, k >= 1 object k-1 (rendered)"),
+        ArraySpec("masks", "int16", ("H", "W"), "0 background, k >= 1 object k-1 (rendered) or segmask instance"),
+        ArraySpec("workspace", "uint8", ("H", "W"), "1 inside the workspace"),
+        ArraySpec("support", "uint8", ("H", "W"), "1 on the support plane (inliers)"),
     ),
 )
 
 CANDIDATES = DatasetSpec(
     name="candidates",
-    version="1.0",
+    version="1.1",
     format="parquet",
     description="Parallel-jaw grasp candidates per frame (METHODS B2); camera and base frames.",
     schema=pa.schema(
@@ -299,6 +312,34 @@ CANDIDATES = DatasetSpec(
             ("approach_base", VEC3),
             ("object_index", pa.int32()),  # mask id under the centre; 0 none, -1 unknown (no masks)
             ("score", pa.float64()),  # the ranking score used by non-maximum suppression
+            ("instance", pa.int32()),  # object hypothesis under the centre (masks or depth segments), >= 1
+            ("valid_depth_fraction", pa.float64()),  # share of real (not hole-filled) depth along the closing line
+        ]
+    ),
+)
+
+FRAME_DIAGNOSTICS = DatasetSpec(
+    name="frame_diagnostics",
+    version="1.0",
+    format="parquet",
+    description="Per frame: candidates found, the shares behind them, and why a frame has too few.",
+    schema=pa.schema(
+        [
+            ("frame_id", pa.string()),
+            ("source", pa.string()),
+            ("kind", pa.string()),  # real or rendered
+            ("candidates", pa.int32()),
+            ("min_candidates", pa.int32()),
+            ("support_inlier_share", pa.float64()),  # of valid-depth pixels; null: no support surface
+            ("foreground_share", pa.float64()),  # of workspace pixels: above the support (or masked)
+            ("valid_depth_share", pa.float64()),  # of all pixels
+            ("workspace_share", pa.float64()),  # of all pixels
+            ("instances", pa.int32()),  # object hypotheses inside the workspace
+            ("passing_lines", pa.int32()),  # (centre, angle) lines passing every test
+            ("antipodal_lines", pa.int32()),  # lines passing the antipodal test
+            ("lines", pa.int32()),  # lines evaluated
+            ("flagged", pa.bool_()),  # candidates < min_candidates
+            ("reason", pa.string()),  # null unless flagged
         ]
     ),
 )
@@ -558,7 +599,7 @@ SUBSET_CURVE = DatasetSpec(
 
 DATASETS: dict[str, DatasetSpec] = {
     s.name: s for s in (OBJECTS, GRASPS, ROBUSTNESS, PATCHES, PATCH_PAIRS, QUARANTINE, STABLE_POSES, FRAMES,
-                        CANDIDATES, DESCRIPTORS, REPLICAS, REPLICA_PARAMS, CANDIDATE_LABELS,
+                        CANDIDATES, FRAME_DIAGNOSTICS, DESCRIPTORS, REPLICAS, REPLICA_PARAMS, CANDIDATE_LABELS,
                         PFC_PREDICTIONS, SCENE_PREDICTIONS, REPLICA_PREDICTIONS, METRICS, COMPARISONS,
                         ACCEPTANCE, FEATURE_SELECTION, SUBSET_CURVE)
 }

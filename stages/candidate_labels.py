@@ -5,7 +5,8 @@ A candidate is **feasible** iff
 1. its grasp line, seen in the frame of the target object (the object under its centre,
    ``frame.objects[object_index - 1]``), has mesh-level robustness (METHODS A3) ``≥ τ_pfc``;
 2. the open gripper at the candidate pose (base frame) touches nothing: no object of the scene
-   (the target included), no bin wall, not the table;
+   (the target included), no bin wall, not the table, not the layout's distractor (a turntable
+   or robot base beside the bin);
 3. the pose is reachable: centre inside a simple workspace and approach tilt ``≤ max_tilt``.
 
 Choices (all documented here; the numeric ones are :class:`LabelParams` fields):
@@ -33,7 +34,11 @@ Choices (all documented here; the numeric ones are :class:`LabelParams` fields):
   :mod:`graspforge.stages._geometry`; only transforms are set), the four bin walls
   (boxes from ``frame.layout``: axis-aligned in the base frame, on the table, ``bin_height`` high,
   ``bin_wall`` thick around ``bin_inner``) and the table (a :data:`TABLE_THICKNESS_M` thick,
-  :data:`TABLE_SIZE_M` wide box whose top is ``z = table_z``).
+  :data:`TABLE_SIZE_M` wide box whose top is ``z = table_z``). A layout with ``bin_height = 0``
+  (a tabletop scene) has no walls. The layout's ``distractor`` (``(kind, x, y, size_x, size_y,
+  height)``, see :class:`~graspforge.stages.frame.Layout`) is a solid obstacle standing on the
+  table: a turntable an exact fcl cylinder (the renderer draws the inscribed 64-gon, within
+  0.15 mm of it at a 0.12 m radius), a robot base an fcl box.
 - **Finger opening** (``finger_opening``): ``"candidate"`` (default) places the fingers' inner
   faces at ``± opening / 2`` — the pre-grasp width the robot commands, which is why candidates
   carry discrete openings (METHODS B2): a narrow opening that clears a neighbour must not be
@@ -55,9 +60,10 @@ Choices (all documented here; the numeric ones are :class:`LabelParams` fields):
   ``table_z + height_min_m ≤ center_z ≤ table_z + height_max_m`` and the angle between the
   approach and ``−z_base`` ``≤ max_tilt_rad``. A proxy for inverse kinematics, not IK.
 - **Real frames** (no objects): supported. ``object_id``/``pfc``/``n_samples`` are null and
-  ``feasible`` is False for every candidate; ``collision_free`` is checked against the table and
-  bin when ``frame.layout`` is known (it then ignores the unknown objects) and is null when it is
-  not; ``reachable`` is computed, with ``table_z = default_table_z_m`` when there is no layout.
+  ``feasible`` is False for every candidate; ``collision_free`` is checked against the table,
+  bin and distractor when ``frame.layout`` is known (it then ignores the unknown objects) and is
+  null when it is not; ``reachable`` is computed, with ``table_z = default_table_z_m`` when there
+  is no layout.
 - **Degenerate rows** (non-finite centre/axis/approach, or an approach parallel to the axis):
   ``collision_free`` null, ``reachable`` False, infeasible; ``pfc`` null.
 """
@@ -187,7 +193,8 @@ def _rigid(pose: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:
 
 #: Key of the fcl BVH in the mesh's own trimesh cache (dropped by trimesh when the mesh changes).
 def _layout_boxes(layout: Layout) -> list[tuple[np.ndarray, np.ndarray, str]]:
-    """(centre, full size, name) of the table and the four bin walls, base frame."""
+    """(centre, full size, name) of the table, the four bin walls (none when ``bin_height`` is
+    0) and the distractor (its bounding box; name ``"distractor:<kind>"``), base frame."""
     z0 = float(layout.table_z)
     cx, cy = (float(x) for x in np.asarray(layout.bin_center, dtype=np.float64))
     ix, iy = (float(x) for x in np.asarray(layout.bin_inner, dtype=np.float64))
@@ -202,7 +209,18 @@ def _layout_boxes(layout: Layout) -> list[tuple[np.ndarray, np.ndarray, str]]:
         for s in (-1.0, 1.0):  # walls normal to y, between the x walls
             out.append((np.array([cx, cy + s * (0.5 * iy + 0.5 * w), zc]),
                         np.array([ix, w, h]), "bin_wall"))
+    if layout.distractor is not None:
+        _, dx, dy, sx, sy, dh = (float(x) for x in layout.distractor)
+        out.append((np.array([dx, dy, z0 + 0.5 * dh]), np.array([sx, sy, dh]),
+                    f"distractor:{layout.distractor_kind}"))
     return out
+
+
+def _layout_geometry(size: np.ndarray, name: str):
+    """The fcl shape of a :func:`_layout_boxes` entry (centred at the origin, axis z)."""
+    if name == "distractor:turntable":
+        return fcl.Cylinder(0.5 * float(size[0]), float(size[2]))
+    return fcl.Box(*map(float, size))
 
 
 def scene_obstacles(frame: Frame, meshes: dict[str, trimesh.Trimesh]):
@@ -218,9 +236,10 @@ def scene_obstacles(frame: Frame, meshes: dict[str, trimesh.Trimesh]):
     -------
     objects : list of fcl.CollisionObject
         Every scene object (its mesh BVH at its pose; one BVH per mesh), then
-        the table and bin walls when ``frame.layout`` is known.
+        the table, bin walls and distractor when ``frame.layout`` is known.
     names : list of str
-        ``"object:<k>"`` (``k`` = mask id), ``"table"`` or ``"bin_wall"``.
+        ``"object:<k>"`` (``k`` = mask id), ``"table"``, ``"bin_wall"``,
+        ``"distractor:turntable"`` or ``"distractor:robot_base"``.
     lo, hi : float64 (K, 3)
         World axis-aligned bounds of each obstacle (for the broad phase).
 
@@ -243,7 +262,7 @@ def scene_obstacles(frame: Frame, meshes: dict[str, trimesh.Trimesh]):
         hi.append(wv.max(axis=0))
     if frame.layout is not None:
         for c, s, name in _layout_boxes(frame.layout):
-            objs.append(fcl.CollisionObject(fcl.Box(*map(float, s)),
+            objs.append(fcl.CollisionObject(_layout_geometry(s, name),
                                             fcl.Transform(np.eye(3), c)))
             names.append(name)
             lo.append(c - 0.5 * s)
@@ -471,7 +490,7 @@ def label_candidates(frame: Frame, candidates: pa.Table, meshes: dict[str, trime
         for i in rows:
             object_id[i] = so.object_id
 
-    # --- collisions against every object, the bin and the table
+    # --- collisions against every object, the bin, the distractor and the table
     collision_free = np.zeros(n, dtype=bool)
     known = frame.layout is not None or n_obj > 0
     if known and valid.any():

@@ -98,7 +98,8 @@ from .frame import Frame
 from .gripper import FRANKA_PANDA, GripperSpec
 
 __all__ = ["CandidateParams", "generate_candidates", "make_candidates", "table_z",
-           "workspace_bounds", "backproject", "project"]
+           "workspace_bounds", "backproject", "project", "prepare", "Prepared",
+           "metric_box_applies", "evaluate_lines"]
 
 
 def _pair(name: str, value) -> tuple[float, float]:
@@ -169,6 +170,44 @@ class CandidateParams:
         Weights ``w_a``, ``w_b``, ``w_c``, ``w_o`` of the score (see the module docstring).
     failure_penalty : float
         Subtracted from the score per failed test.
+    use_masks : bool
+        Take the frame's instance masks (rendered ground truth, or a capture's segmask) as the
+        foreground and the object hypotheses when it has them; False: always segment the depth
+        (the rendered scenes then test the logic real frames get).
+    min_instance_area_m2 : float
+        Depth segments with a smaller surface area are noise, not objects, m².
+    max_instance_extent_m : float
+        Depth segments longer than this (along their main axis on the support) are structure
+        (bin walls, robot parts, furniture), not objects, m.
+    border_extent_m : float
+        Depth segments touching the image border and longer than this are structure (a robot
+        base or turntable running off the image), m.
+    instance_jump_m, instance_jump_per_m : float
+        Neighbouring foreground pixels whose depths differ by more than
+        ``instance_jump_m + instance_jump_per_m · z`` belong to different segments.
+    structure_gap_m, thin_structure_m : float
+        Sensor holes up to ``structure_gap_m`` wide are bridged when telling structure from
+        objects: a segment thinner than ``thin_structure_m`` (minor extent) that belongs to a
+        bridged whole longer than ``max_instance_extent_m`` is structure (a bin wall broken
+        into pieces by structured-light holes), m.
+    instance_erosion_px : int
+        The jump-free foreground is eroded by this many pixels before its components are
+        labelled (the eroded-away pixels then join the nearest component), px.
+    max_per_instance : int
+        Candidates per object hypothesis before the others get theirs; 0 (default) =
+        ``ceil(n_candidates / hypotheses)`` (candidates spread over the objects), then the rest
+        in rank order.
+    spread : str
+        Where that cap applies: ``"depth"`` (default: object hypotheses segmented from depth,
+        i.e. real frames and ``use_masks=False``; rendered scenes with their ground-truth masks
+        keep the plain rank order their labels were measured with), ``"always"`` or ``"never"``.
+    reference_width_px : int
+        ``stride_px``, ``margin_px`` and ``nms_radius_px`` hold for images up to this wide;
+        wider images scale them by ``width / reference_width_px`` (a 1280-pixel frame gets a
+        centre every 8 px: the same density on the objects, a quarter of the lines).
+    max_fill_px : int
+        Invalid depth within this many pixels of valid depth is filled with the nearest valid
+        depth for the geometry (foreground, segments, closing lines); centres stay on real depth.
     """
 
     n_candidates: int = 60
@@ -199,11 +238,32 @@ class CandidateParams:
     centre_weight: float = 0.25
     opening_weight: float = 0.1
     failure_penalty: float = 4.0
+    use_masks: bool = True
+    min_instance_area_m2: float = 3e-4
+    max_instance_extent_m: float = 0.35
+    border_extent_m: float = 0.12
+    instance_jump_m: float = 0.004
+    instance_jump_per_m: float = 0.005
+    instance_erosion_px: int = 2
+    structure_gap_m: float = 0.03
+    thin_structure_m: float = 0.02
+    max_per_instance: int = 0
+    spread: str = "depth"
+    max_fill_px: int = 12
+    reference_width_px: int = 640
 
     def __post_init__(self) -> None:
         if not isinstance(self.gripper, GripperSpec):
             raise ValueError(f"gripper must be a GripperSpec, got {type(self.gripper).__name__}")
-        for f in ("n_candidates", "n_angles", "stride_px"):
+        if self.spread not in ("depth", "always", "never"):
+            raise ValueError(f"spread must be depth, always or never, got {self.spread!r}")
+        if not isinstance(self.use_masks, bool):
+            raise ValueError(f"use_masks must be true or false, got {self.use_masks!r}")
+        for f in ("max_per_instance", "max_fill_px", "instance_erosion_px"):
+            v = getattr(self, f)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+                raise ValueError(f"{f} must be a non-negative integer, got {v!r}")
+        for f in ("n_candidates", "n_angles", "stride_px", "reference_width_px"):
             v = getattr(self, f)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"{f} must be a positive integer, got {v!r}")
@@ -227,7 +287,9 @@ class CandidateParams:
                   "min_height_m", "nms_radius_px", "nms_angle_tol_rad", "jaw_clearance_m",
                   "friction_coef", "normal_tolerance_rad", "height_tolerance_m",
                   "antipodal_weight", "balance_weight", "centre_weight", "opening_weight",
-                  "failure_penalty"):
+                  "failure_penalty", "min_instance_area_m2", "max_instance_extent_m",
+                  "border_extent_m", "instance_jump_m", "instance_jump_per_m",
+                  "structure_gap_m", "thin_structure_m"):
             v = getattr(self, f)
             if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
                 raise ValueError(f"{f} must be a number, got {v!r}")
@@ -241,6 +303,10 @@ class CandidateParams:
                 raise ValueError(f"{f} must lie in (0, 0.05] m, got {v!r}")
             object.__setattr__(self, f, float(v))
 
+    def pixel_scale(self, width: int) -> float:
+        """Factor of the pixel-sized params for an image ``width`` pixels wide (>= 1)."""
+        return max(1.0, float(width) / float(self.reference_width_px))
+
     @property
     def min_center_height_m(self) -> float:
         """Lowest centre height above the table the clamp allows, m."""
@@ -249,9 +315,23 @@ class CandidateParams:
 
 # -- shared RGB-D helpers (also used by descriptors and replicas) ----------------------------
 def table_z(frame: Frame) -> float:
-    """Height of the table top in the base frame, m: ``layout.table_z``, or 0 for a frame
-    without layout (real frames: the base frame has z = 0 on the table plane)."""
-    return float(frame.layout.table_z) if frame.layout is not None else 0.0
+    """Height of the table top in the base frame, m: ``layout.table_z`` (rendered scenes); for
+    a real frame with a declared pose, the base z of the support plane below the camera; else 0
+    (a base frame estimated from the support plane has z = 0 on it)."""
+    if frame.layout is not None:
+        return float(frame.layout.table_z)
+    if frame.support_plane is not None and frame.info.get("pose_source") == "declared":
+        n, d = np.asarray(frame.support_plane[:3], dtype=np.float64), float(frame.support_plane[3])
+        T = np.asarray(frame.cam_to_base, dtype=np.float64)
+        return float(T[2, :3] @ (-d * n) + T[2, 3])
+    return 0.0
+
+
+def metric_box_applies(frame: Frame) -> bool:
+    """Whether the base-frame workspace box (x and y) means anything for this frame: not when
+    the base frame was only estimated from the support plane (its origin is the camera's foot,
+    not the robot); the height range applies always."""
+    return frame.info.get("pose_source") != "support"
 
 
 def workspace_bounds(frame: Frame, wx, wy, wz) -> tuple[np.ndarray, np.ndarray]:
@@ -392,10 +472,13 @@ def make_candidates(frame: Frame, u, v, angle, opening, *, grasp_depth_m: float 
                   obj, sc)
 
 
-def _table(frame, u, v, angle, opening, centre, axis, approach, obj, score) -> pa.Table:
+def _table(frame, u, v, angle, opening, centre, axis, approach, obj, score, instance=None,
+           valid_fraction=None) -> pa.Table:
     T = np.asarray(frame.cam_to_base, dtype=np.float64)
     R, t = T[:3, :3], T[:3, 3]
     n = len(u)
+    instance = np.maximum(obj, 0) if instance is None else instance
+    valid_fraction = np.full(n, np.nan) if valid_fraction is None else valid_fraction
     idx = np.arange(n, dtype=np.int64)
     cols = {
         "candidate_id": pa.array(hash_ids(frame.frame_id, "candidate", idx), type=pa.int64()),
@@ -409,39 +492,245 @@ def _table(frame, u, v, angle, opening, centre, axis, approach, obj, score) -> p
         "approach_base": vec3(approach @ R.T),
         "object_index": pa.array(obj, type=pa.int32()),
         "score": pa.array(score, type=pa.float64()),
+        "instance": pa.array(np.asarray(instance, dtype=np.int32), type=pa.int32()),
+        "valid_depth_fraction": pa.array(np.asarray(valid_fraction, dtype=np.float64),
+                                         type=pa.float64()),
     }
     return table(cols, CANDIDATES.schema)
 
 
-def _foreground(frame: Frame, depth: np.ndarray, min_height_m: float) -> np.ndarray:
-    """Boolean (H, W) foreground (see the module docstring)."""
+@dataclass
+class Prepared:
+    """Per-pixel inputs of the candidate search of one frame (see :func:`prepare`).
+
+    Attributes
+    ----------
+    depth : float64 (H, W)
+        Depth with small holes filled (nearest valid pixel within ``max_fill_px``), NaN else.
+    real : bool (H, W)
+        Pixels whose depth was measured (not filled).
+    height : float64 (H, W)
+        Height above the support surface (or table), m; ``-inf`` where ``depth`` is NaN.
+    workspace : bool (H, W)
+        Pixels candidates may be centred on.
+    foreground : bool (H, W)
+        Object pixels inside the workspace.
+    labels : int32 (H, W)
+        Object hypothesis of each foreground pixel (1..n), 0 elsewhere.
+    n_instances : int
+    source : str
+        ``"masks"`` or ``"depth"``: where the foreground came from.
+    dropped : dict
+        Depth segments left out, by reason (``small``, ``long``, ``border``).
+    """
+
+    depth: np.ndarray
+    real: np.ndarray
+    height: np.ndarray
+    workspace: np.ndarray
+    foreground: np.ndarray
+    labels: np.ndarray
+    n_instances: int
+    source: str
+    dropped: dict
+
+
+def _fill(depth: np.ndarray, max_px: int) -> np.ndarray:
+    """Invalid pixels within ``max_px`` of a valid one take the nearest valid depth."""
+    from scipy import ndimage
+
     valid = np.isfinite(depth)
-    if frame.masks is not None:
-        return (np.asarray(frame.masks) > 0) & valid
+    if valid.all() or not valid.any() or max_px <= 0:
+        return depth.copy()
+    dist, (iv, iu) = ndimage.distance_transform_edt(~valid, return_indices=True)
+    out = depth[iv, iu]
+    out[dist > max_px] = np.nan
+    return out
+
+
+def _heights(frame: Frame, depth: np.ndarray) -> np.ndarray:
+    """Height above the table or support plane of every pixel, m (NaN where depth is NaN)."""
+    K = np.asarray(frame.K, dtype=np.float64)
+    if frame.layout is None and frame.support_plane is not None:
+        from .support import heights
+
+        return heights(depth, K, frame.support_plane)
     T = np.asarray(frame.cam_to_base, dtype=np.float64)
     h, w = depth.shape
-    vv, uu = np.mgrid[0:h, 0:w]
-    p = backproject(frame.K, uu, vv, np.where(valid, depth, 0.0))
-    zb = p @ T[2, :3] + T[2, 3]
-    return valid & (zb > table_z(frame) + min_height_m)
+    u = (np.arange(w, dtype=np.float64) - K[0, 2]) / K[0, 0]
+    v = (np.arange(h, dtype=np.float64) - K[1, 2]) / K[1, 1]
+    return depth * (T[2, 0] * u[None, :] + T[2, 1] * v[:, None] + T[2, 2]) + T[2, 3] - table_z(frame)
 
 
-def _nms(order_u, order_v, order_ang, n_keep: int, radius: float, tol: float) -> np.ndarray:
-    """Greedy NMS over candidates already in rank order; returns the kept positions."""
+def _extents(ll: np.ndarray, P: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Major and minor extents (m) of labelled points on the base x–y plane: the lengths of
+    uniform bars with the points' variances along their principal axes (``sqrt(12 λ)``)."""
+    c = np.maximum(np.bincount(ll, minlength=n + 1).astype(np.float64), 1.0)
+    mx = np.bincount(ll, weights=P[:, 0], minlength=n + 1) / c
+    my = np.bincount(ll, weights=P[:, 1], minlength=n + 1) / c
+    dx, dy = P[:, 0] - mx[ll], P[:, 1] - my[ll]
+    sxx = np.bincount(ll, weights=dx * dx, minlength=n + 1) / c
+    syy = np.bincount(ll, weights=dy * dy, minlength=n + 1) / c
+    sxy = np.bincount(ll, weights=dx * dy, minlength=n + 1) / c
+    r = np.sqrt(0.25 * (sxx - syy) ** 2 + sxy ** 2)
+    return np.sqrt(12.0 * (0.5 * (sxx + syy) + r)), np.sqrt(12.0 * np.maximum(0.5 * (sxx + syy) - r, 0.0))
+
+
+def _through_holes(fg: np.ndarray, hole: np.ndarray, r: float) -> np.ndarray:
+    """The foreground closed by a disc of radius ``r`` px across invalid depth only (a wall
+    broken by sensor holes is one structure again; table pixels still separate objects)."""
+    from scipy import ndimage
+
+    if r < 1 or not hole.any():
+        return fg
+    dil = ndimage.distance_transform_edt(~fg) <= r
+    closed = ndimage.distance_transform_edt(dil) > r
+    return fg | (closed & hole)
+
+
+def _segments(frame: Frame, depth: np.ndarray, fg: np.ndarray, p: "CandidateParams",
+              hole: np.ndarray | None = None, above: np.ndarray | None = None
+              ) -> tuple[np.ndarray, int, dict]:
+    """Object hypotheses from depth: 4-connected foreground pixels without a depth jump
+    between them (connected in 3-D, not only in the image), jump pixels given to the nearest
+    segment; segments too small, too long, or long and running off the image are dropped, and
+    so are thin segments (minor extent below ``thin_structure_m``) of a structure that is long
+    once the foreground is closed across sensor holes (bin walls broken by holes)."""
+    from scipy import ndimage
+
+    z = np.where(fg, depth, np.nan)
+    thr = p.instance_jump_m + p.instance_jump_per_m * np.nan_to_num(z, nan=0.0)
+    with np.errstate(invalid="ignore"):
+        jh = (np.abs(z[:, 1:] - z[:, :-1]) > np.maximum(thr[:, 1:], thr[:, :-1])) & fg[:, 1:] & fg[:, :-1]
+        jv = (np.abs(z[1:] - z[:-1]) > np.maximum(thr[1:], thr[:-1])) & fg[1:] & fg[:-1]
+    edge = np.zeros_like(fg)
+    edge[:, 1:] |= jh
+    edge[:, :-1] |= jh
+    edge[1:] |= jv
+    edge[:-1] |= jv
+    # eroded cores: thin bridges (a shadowed seam between touching objects) do not join them
+    core = ndimage.binary_erosion(fg & ~edge, iterations=p.instance_erosion_px) if p.instance_erosion_px else fg & ~edge
+    lab, n = ndimage.label(core)
+    dropped = {"small": 0, "long": 0, "border": 0}
+    if n == 0:
+        return np.zeros(fg.shape, np.int32), 0, dropped
+    if edge.any():
+        _, (iv, iu) = ndimage.distance_transform_edt(lab == 0, return_indices=True)
+        lab = np.where(fg, lab[iv, iu], 0)
+    K = np.asarray(frame.K, dtype=np.float64)
+    T = np.asarray(frame.cam_to_base, dtype=np.float64)
+    vv, uu = np.nonzero(lab)
+    ll = lab[vv, uu]
+    zz = depth[vv, uu]
+    P = backproject(K, uu, vv, zz) @ T[:3, :3].T + T[:3, 3]
+    area = np.bincount(ll, weights=zz * zz / (K[0, 0] * K[1, 1]), minlength=n + 1)
+    extent, minor = _extents(ll, P, n)
+    h, w = fg.shape
+    # structures broken by holes: close across invalid depth, measure the closed components
+    in_long = np.zeros(n + 1, dtype=bool)
+    if hole is not None and hole.any():
+        # on everything above the support, inside the workspace or not (a wall's pieces in the
+        # workspace belong to a wall that runs outside it)
+        allfg = fg if above is None else (above | fg)
+        r = p.structure_gap_m * float(K[0, 0]) / max(float(np.median(zz)), 1e-6)
+        clab, cn = ndimage.label(_through_holes(allfg, hole, r))
+        if cn:
+            av, au = np.nonzero(allfg)
+            Pa = backproject(K, au, av, depth[av, au]) @ T[:3, :3].T + T[:3, 3]
+            cext, _ = _extents(clab[av, au], Pa, cn)
+            long_c = cext > p.max_instance_extent_m
+            in_long[np.unique(ll[long_c[clab[vv, uu]]])] = True
+    border = np.zeros(n + 1, dtype=bool)
+    for edge_labels in (lab[0], lab[-1], lab[:, 0], lab[:, -1]):
+        border[edge_labels] = True
+    small = area < p.min_instance_area_m2
+    long_ = (extent > p.max_instance_extent_m) | (in_long & (minor < p.thin_structure_m))
+    off = border & (extent > p.border_extent_m)
+    keep = ~(small | long_ | off)
+    keep[0] = False
+    dropped = {"small": int(small[1:].sum()), "long": int((long_ & ~small)[1:].sum()),
+               "border": int((off & ~small & ~long_)[1:].sum())}
+    new = np.zeros(n + 1, dtype=np.int32)
+    new[keep] = np.arange(1, int(keep.sum()) + 1, dtype=np.int32)
+    return new[lab], int(keep.sum()), dropped
+
+
+def prepare(frame: Frame, p: "CandidateParams") -> Prepared:
+    """Filled depth, heights, workspace, foreground and object hypotheses of a frame.
+
+    Foreground (choice): with ``use_masks`` and masks on the frame, ``masks > 0`` (inside a
+    workspace the catalog declared; the automatic one is not needed then); else the pixels
+    more than ``min_height_m`` above the support surface (real frames without a layout) or the
+    table (rendered scenes and frames without a support plane) inside the frame's workspace,
+    segmented into hypotheses by :func:`_segments`.
+    """
+    raw = np.asarray(frame.depth, dtype=np.float64)
+    real = np.isfinite(raw)
+    masked = p.use_masks and frame.masks is not None
+    # holes are filled where the objects come from depth; with masks their extent is known and
+    # invalid depth stays free space (the rule rendered scenes' labels were measured with)
+    depth = raw if masked else _fill(raw, p.max_fill_px)
+    valid = np.isfinite(depth)
+    height = _heights(frame, depth)
+    height = np.where(valid, height, -np.inf)
+    ws = (np.ones(raw.shape, dtype=bool) if frame.workspace is None
+          else np.asarray(frame.workspace, dtype=bool))
+    if masked:
+        if frame.info.get("workspace_source") in (None, "auto", "none"):
+            ws = np.ones(raw.shape, dtype=bool)
+        m = np.asarray(frame.masks)
+        fg = (m > 0) & valid & ws
+        labels = np.where(fg, m, 0).astype(np.int32)
+        n = int(len(np.unique(labels[labels > 0])))
+        return Prepared(depth, real, height, ws, fg, labels, n, "masks", {})
+    above = valid & (height > p.min_height_m)
+    fg = above & ws
+    labels, n, dropped = _segments(frame, depth, fg, p, hole=~real, above=above)
+    return Prepared(depth, real, height, ws, labels > 0, labels, n, "depth", dropped)
+
+
+def _nms(order_u, order_v, order_ang, n_keep: int, radius: float, tol: float,
+         group=None, cap: int | None = None, first=None) -> np.ndarray:
+    """Greedy NMS over candidates already in rank order; returns the kept positions (in the
+    order kept).
+
+    With ``group``, ``cap`` and ``first``: a first pass keeps only ``first`` candidates and at
+    most ``cap`` per group (object hypothesis), so the best grasps of every object come before
+    the tenth of one; a second pass then fills up to ``n_keep`` from everything left, in rank
+    order, still suppressing neighbours of every kept candidate."""
     m = len(order_u)
     alive = np.ones(m, dtype=bool)
     kept: list[int] = []
     r2 = radius * radius
-    while m and len(kept) < n_keep:
-        i = int(np.argmax(alive))
-        if not alive[i]:
-            break
+
+    def take(i):
         kept.append(i)
         alive[i] = False
         d2 = (order_u - order_u[i]) ** 2 + (order_v - order_v[i]) ** 2
         da = np.abs(order_ang - order_ang[i]) % np.pi
         da = np.minimum(da, np.pi - da)
-        alive &= ~((d2 <= r2) & (da < tol))
+        alive[:] &= ~((d2 <= r2) & (da < tol))
+
+    if group is not None and cap is not None and first is not None and m:
+        group = np.asarray(group)
+        counts: dict[int, int] = {}
+        eligible = np.asarray(first, dtype=bool).copy()
+        while len(kept) < n_keep:
+            cand = np.flatnonzero(alive & eligible)
+            if not len(cand):
+                break
+            i = int(cand[0])
+            gi = int(group[i])
+            if counts.get(gi, 0) >= cap:
+                eligible &= group != gi  # this object has its share for now
+                continue
+            counts[gi] = counts.get(gi, 0) + 1
+            take(i)
+    while m and len(kept) < n_keep:
+        i = int(np.argmax(alive))
+        if not alive[i]:
+            break
+        take(i)
     return np.asarray(kept, dtype=np.int64)
 
 
@@ -478,7 +767,7 @@ def _footprint_max(Hmax: np.ndarray, K: np.ndarray, origin: np.ndarray, axes: np
     return _gather(Hmax, u, v, -np.inf).max(axis=(-2, -1))
 
 
-def _evaluate(frame: Frame, p: CandidateParams) -> dict:
+def evaluate_lines(frame: Frame, p: CandidateParams, prep: Prepared | None = None) -> dict:
     """Every (centre, angle) line of a frame with its opening, tests and score (unranked).
 
     Returns a dict of arrays: ``gu``, ``gv``, ``centre`` (P, …) per centre; ``angles``, ``axes``
@@ -486,23 +775,21 @@ def _evaluate(frame: Frame, p: CandidateParams) -> dict:
     ``gap``, ``fingers``, ``palm`` (P, A); ``approach`` (3,).
     """
     g = p.gripper
-    depth = np.asarray(frame.depth, dtype=np.float64)
+    prep = prepare(frame, p) if prep is None else prep
+    depth = prep.depth
     h, w = depth.shape
     K = np.asarray(frame.K, dtype=np.float64)
-    valid = np.isfinite(depth)
-    fg = _foreground(frame, depth, p.min_height_m)
+    fg = prep.foreground
     T = np.asarray(frame.cam_to_base, dtype=np.float64)
     R, t = T[:3, :3], T[:3, 3]
     tz = table_z(frame)
-    vv, uu = np.mgrid[0:h, 0:w]
-    hgt = backproject(K, uu, vv, np.where(valid, depth, 0.0)) @ T[2, :3] + T[2, 3] - tz
-    hgt = np.where(valid, hgt, -np.inf)  # height above the table; invalid depth = free
-    lab = (np.where(fg, np.asarray(frame.masks), 0).astype(np.int32) if frame.masks is not None
-           else fg.astype(np.int32))
-    m = p.margin_px
-    gv, gu = np.mgrid[m:max(h - m, m):p.stride_px, m:max(w - m, m):p.stride_px]
+    hgt = prep.height  # height above the table / support; invalid depth = free (-inf)
+    lab = prep.labels
+    sc = p.pixel_scale(w)
+    m, stride = int(round(p.margin_px * sc)), max(1, int(round(p.stride_px * sc)))
+    gv, gu = np.mgrid[m:max(h - m, m):stride, m:max(w - m, m):stride]
     gu, gv = gu.reshape(-1), gv.reshape(-1)
-    sel = fg[gv, gu]
+    sel = fg[gv, gu] & prep.real[gv, gu]  # centres on measured depth only
     gu, gv = gu[sel], gv[sel]
     a = _approach_cam(frame)
     surf = backproject(K, gu, gv, depth[gv, gu])  # (P, 3)
@@ -510,6 +797,8 @@ def _evaluate(frame: Frame, p: CandidateParams) -> dict:
     centre = surf + dd[:, None] * a
     lo, hi = workspace_bounds(frame, p.workspace_x, p.workspace_y, p.workspace_z)
     cb = centre @ R.T + t
+    if not metric_box_applies(frame):  # an estimated base frame: only the height range
+        lo[:2], hi[:2] = -np.inf, np.inf
     inside = np.all((cb >= lo) & (cb <= hi), axis=1)
     gu, gv, surf, centre, cb = gu[inside], gv[inside], surf[inside], centre[inside], cb[inside]
     ch = cb[:, 2] - tz  # centre height above the table (P,)
@@ -547,6 +836,11 @@ def _evaluate(frame: Frame, p: CandidateParams) -> dict:
     k = np.searchsorted(ops, need - 1e-12, side="left")
     fit = (k < len(ops)) & (left < nh) & (right < nh)
     opening = ops[np.minimum(k, len(ops) - 1)]  # (P, A)
+    # share of measured (not filled) depth along the closing line between the jaws (on the image)
+    on_image = np.isfinite(lu) & np.isfinite(lv) & (lu > -0.5) & (lu < w - 0.5) & (lv > -0.5) & (lv < h - 0.5)
+    within = (np.abs(j * ds)[None, None, :] <= 0.5 * opening[..., None]) & on_image
+    measured = _gather(prep.real, lu, lv, False)
+    valid_frac = (measured & within).sum(-1) / np.maximum(within.sum(-1), 1)
 
     # gap between each run end and the finger's inner face: no target, nothing above the tips
     tip_h = ch - g.center_depth_m  # (P,)
@@ -609,7 +903,8 @@ def _evaluate(frame: Frame, p: CandidateParams) -> dict:
     return {"gu": gu, "gv": gv, "centre": centre, "angles": angles, "axes": axes,
             "approach": a, "opening": opening, "score": score, "fit": fit,
             "antipodal": antipodal_ok, "gap": gap_ok, "fingers": fingers_ok, "palm": palm_ok,
-            "antipodal_quality": antipodal, "balance": balance}
+            "antipodal_quality": antipodal, "balance": balance, "instance": tl,
+            "valid_depth_fraction": valid_frac}
 
 
 def generate_candidates(frame: Frame, *, params: CandidateParams,
@@ -636,7 +931,8 @@ def generate_candidates(frame: Frame, *, params: CandidateParams,
     p = params
     if not np.any(np.isfinite(np.asarray(frame.depth, dtype=np.float64))):
         raise BadInput(f"frame {frame.frame_id}: no valid depth")
-    e = _evaluate(frame, p)
+    prep = prepare(frame, p)
+    e = evaluate_lines(frame, p, prep)
     gu, gv, centre, angles, axes, a = (e[k] for k in ("gu", "gv", "centre", "angles", "axes",
                                                         "approach"))
     P, A = len(gu), len(angles)
@@ -648,11 +944,20 @@ def generate_candidates(frame: Frame, *, params: CandidateParams,
     ai = np.tile(np.arange(A), P)
     tie = rng.random(len(score))
     order = np.lexsort((tie, -score))
-    keep = order[_nms(gu[pi[order]].astype(np.float64), gv[pi[order]].astype(np.float64),
-                      angles[ai[order]], p.n_candidates, p.nms_radius_px, p.nms_angle_tol_rad)]
+    passing = (e["fit"] & e["antipodal"] & e["gap"] & e["fingers"] & e["palm"]).reshape(-1)
+    inst = np.asarray(e["instance"], dtype=np.int64)[pi]
+    n_inst = len(np.unique(inst[passing])) if passing.any() else 0
+    cap = p.max_per_instance or (-(-p.n_candidates // n_inst) if n_inst else p.n_candidates)
+    spread = p.spread == "always" or (p.spread == "depth" and prep.source == "depth")
+    pos = _nms(gu[pi[order]].astype(np.float64), gv[pi[order]].astype(np.float64),
+               angles[ai[order]], p.n_candidates, p.nms_radius_px * p.pixel_scale(frame.shape[1]),
+               p.nms_angle_tol_rad,
+               group=inst[order] if spread else None, cap=cap, first=passing[order])
+    keep = order[np.sort(pos)]  # back in rank order (score non-increasing)
     kp, ka = pi[keep], ai[keep]
     obj = (np.asarray(frame.masks)[gv[kp], gu[kp]].astype(np.int32) if frame.masks is not None
            else np.full(len(keep), -1, dtype=np.int32))
     return _table(frame, gu[kp].astype(np.float64), gv[kp].astype(np.float64), angles[ka],
                   opening[keep], centre[kp], axes[ka], np.broadcast_to(a, (len(keep), 3)), obj,
-                  score[keep])
+                  score[keep], inst[keep].astype(np.int32),
+                  e["valid_depth_fraction"].reshape(-1)[keep])

@@ -11,6 +11,30 @@ Scene
 - Base frame: the robot base at the origin, z up; the table top is the plane ``z = table_z``.
 - Bin: four wall boxes around an inner rectangle ``bin_inner`` centred at ``bin_center``, from
   the table up to ``table_z + bin_height``; the bin floor is the table top.
+- Tabletop (choice: ``bin_height = 0`` rather than a separate flag, so the
+  :class:`~graspforge.stages.frame.Layout` says it the same way and every consumer of a layout
+  already skips walls of zero height): no walls are rendered or recorded; the objects are
+  still placed inside ``bin_inner`` (the layout keeps that rectangle), so the same scenes can be
+  seen without walls. For oblique views, ``camera_tilt_deg`` 30–45 with the default camera keeps
+  the whole placement rectangle up to 0.25 m above the table inside the image (projected
+  corners between columns 110–528 and rows 28–338 at 640 × 480), so tabletop objects are fully
+  in view (only mutual occlusion); with a bin, the near wall hides objects at such tilts, as it
+  does in a real bin. Nothing had to change for that.
+- Distractor (``distractor``: ``"turntable"`` or ``"robot_base"``, default None): a tall thing
+  that is NOT an object standing on the table beside the bin, the kind of surface a real frame
+  shows at its edge (a turntable top is a plane parallel to the table and higher; a robot base
+  rises out of view). A turntable is a vertical cylinder (default diameter 0.24 m, top 0.08 m
+  above the table), a robot base a vertical box column (default 0.15 × 0.15 m, 0.35 m tall);
+  ``distractor_size_m`` / ``distractor_height_m`` override the sizes. Its position is computed,
+  not drawn (:func:`distractor_geometry`): centred where the ray through the right image border
+  at the principal row meets the plane of its top, so its top straddles the right border, then
+  pushed along base +x until it keeps ``distractor_gap_m`` (0.02 m) to the outer face of the
+  +x bin wall. With the default camera (0.75 m, tilt 0) a turntable's top is half in view
+  (centre x = 0.857 m; 7.0 % of the image is turntable); a robot base has to stand at
+  x = 0.805 m to clear the wall, its top is then out of view and its inner side face covers
+  6.9 % of the image (up to 0.318 m above the table). It has mask 0, a plain grey albedo, is
+  not in ``Frame.objects`` and is recorded in ``Frame.layout.distractor`` (so the ``frames``
+  dataset and the candidate labels' collision world have it).
 - Table: a square quad of half-size ``table_half_size_m`` at ``z = table_z`` centred under the
   bin (rays beyond it miss: NaN depth, mask 0, black colour).
 - Camera: at ``camera_height_m`` above the table, looking at the bin centre on the table; with
@@ -40,7 +64,8 @@ hull is exactly ``table_z``.
 Image formation
 ---------------
 One batched embree ray cast per frame (all H·W pixels, one ray through each pixel centre)
-against one scene holding the posed objects, the bin walls and the table; the hit distance is
+against one scene holding the posed objects, the bin walls (if any), the table and the
+distractor (if any; a turntable is a 64-facet cylinder); the hit distance is
 recomputed in float64 from the hit triangle's plane (:mod:`._geometry`). Depth is the camera z of
 the hit, the mask the owner of the hit triangle, the colour ``albedo · (ambient + diffuse ·
 max(0, n·l))`` with the flat face normal ``n`` turned toward the camera, a directional light
@@ -52,7 +77,7 @@ Albedo and texture (choice): each object's look is a pure function of its ``obje
 (a base colour and a darker or lighter variant of it) and a pattern evaluated in the *object
 frame* (so it moves with the object): stripes of period 8–40 mm along a hashed unit axis, or a
 3-D checker of that period. The table is a two-tone 50 mm checker in the base frame, the bin a
-plain blue-grey.
+plain blue-grey, the distractor a plain grey (0.5).
 
 Sensor model (:func:`add_sensor_noise`), in this order, on the noise-free depth ``z``:
 
@@ -65,13 +90,27 @@ Sensor model (:func:`add_sensor_noise`), in this order, on the noise-free depth 
    (independently per pixel);
 5. depths outside ``depth_range_m`` become NaN.
 
+Then, after the colour noise (so the colour and every earlier draw stay those of the same scene
+without holes), structured-light style dropouts (:func:`add_depth_holes`, only when
+``hole_fraction > 0``): white noise smoothed by a Gaussian of σ = ``hole_blob_px`` (default
+6 px) and thresholded so that exactly ``round(hole_fraction · n_valid)`` of the valid pixels
+(those of the highest field) become NaN: correlated blobs independent of the scene, on top of
+the edge and reflective holes. ``hole_fraction = 0.3`` on the default scene of the tests
+removes 29.8 % of the image (0.3 of the 99.4 % valid pixels). Choice: a fraction of the valid
+pixels, exact, rather than a fixed field threshold, so the share does not vary with the field's
+blob statistics or with how much was already invalid.
+
 An object is reflective when ``u(object_id) < reflective_fraction`` with ``u`` a uniform number
 hashed from the id (choice: reflectivity is a property of the object, like its texture, so the
 fraction holds over the catalog, not exactly per scene). Masks and colour are noise-free ground
 truth: a pixel keeps its mask label where its depth is a hole.
 
 Random draws, in order: light, the stable pose of every object, the placement draws (largest
-footprint first), then the sensor noise, then the colour noise.
+footprint first), then the sensor noise, then the colour noise, then (``hole_fraction > 0``
+only) the hole field. The distractor and the tabletop draw nothing. New draws only come after
+the existing ones, and with the new parameters at their defaults (``distractor=None``,
+``bin_height > 0``, ``hole_fraction=0``) nothing is drawn or built differently: the arrays are
+bit-identical to those of the renderer before these parameters existed.
 """
 from __future__ import annotations
 
@@ -106,7 +145,17 @@ __all__ = [
     "scene_layout",
     "object_look",
     "is_reflective",
+    "add_depth_holes",
+    "distractor_geometry",
+    "distractor_mesh",
+    "DISTRACTOR_DEFAULTS",
 ]
+
+#: Default (footprint size x y, height above the table) of each distractor kind, m.
+DISTRACTOR_DEFAULTS = {"turntable": ((0.24, 0.24), 0.08), "robot_base": ((0.15, 0.15), 0.35)}
+#: Facets around a rendered turntable (the inscribed 64-gon is within 0.15 mm of the circle
+#: of a 0.12 m radius; the collision check of ``candidate_labels`` uses the exact cylinder).
+_TURNTABLE_SECTIONS = 64
 
 
 @dataclass(frozen=True)
@@ -137,7 +186,8 @@ class RenderParams:
     bin_inner : (float, float)
         Inner size of the bin along base x and y, m.
     bin_height : float
-        Height of the walls above the table, m.
+        Height of the walls above the table, m; 0: no bin (a tabletop scene: no walls are
+        rendered or recorded, the objects are still placed inside ``bin_inner``).
     bin_wall : float
         Wall thickness, m.
     place_tries : int
@@ -166,6 +216,24 @@ class RenderParams:
         Range of the light's elevation above the table, degrees.
     color_noise : float
         σ of the Gaussian noise added to the colour, 8-bit levels.
+    distractor : str or None
+        A tall non-object beside the bin at the right image border: ``"turntable"`` (vertical
+        cylinder), ``"robot_base"`` (vertical box column) or None (default: none). See
+        :func:`distractor_geometry`.
+    distractor_size_m : float, (float, float) or None
+        Footprint extents along base x and y, m (a turntable: its diameter, one number); None:
+        the kind's default (:data:`DISTRACTOR_DEFAULTS`). Stored as a pair.
+    distractor_height_m : float or None
+        Height of its top above the table, m; None: the kind's default.
+    distractor_gap_m : float
+        Smallest gap between the distractor's footprint and the outer faces of the bin
+        walls, m.
+    hole_fraction : float
+        Share of the valid depth pixels removed as blobs after the sensor noise, in [0, 1)
+        (see :func:`add_depth_holes`); 0 (default) draws nothing.
+    hole_blob_px : float
+        σ (pixels) of the Gaussian filter that smooths the white noise of the hole field:
+        the blobs' size scale.
     """
 
     width: int = 640
@@ -197,6 +265,12 @@ class RenderParams:
     diffuse: float = 0.65
     light_elevation_deg: tuple[float, float] = (35.0, 80.0)
     color_noise: float = 2.0
+    distractor: str | None = None
+    distractor_size_m: tuple[float, float] | None = None
+    distractor_height_m: float | None = None
+    distractor_gap_m: float = 0.02
+    hole_fraction: float = 0.0
+    hole_blob_px: float = 6.0
 
     def __post_init__(self) -> None:
         # YAML gives lists: store tuples of floats / ints (hashable, frozen).
@@ -217,8 +291,8 @@ class RenderParams:
             raise ValueError("camera_height_m must be above the bin walls")
         if not 0.0 <= self.camera_tilt_deg <= 80.0:
             raise ValueError(f"camera_tilt_deg must be in [0, 80], got {self.camera_tilt_deg}")
-        if min(self.bin_inner) <= 0 or self.bin_wall <= 0 or self.bin_height <= 0:
-            raise ValueError("bin_inner, bin_wall and bin_height must be > 0")
+        if min(self.bin_inner) <= 0 or self.bin_wall <= 0 or self.bin_height < 0:
+            raise ValueError("bin_inner and bin_wall must be > 0, bin_height >= 0 (0: no bin)")
         if self.noise_a < 0 or self.noise_b < 0:
             raise ValueError("noise_a and noise_b must be >= 0")
         for k in ("edge_hole_prob", "reflective_fraction", "reflective_hole_prob"):
@@ -226,6 +300,32 @@ class RenderParams:
                 raise ValueError(f"{k} must be in [0, 1], got {getattr(self, k)!r}")
         if int(self.place_tries) < 1:
             raise ValueError("place_tries must be >= 1")
+        if not 0.0 <= self.hole_fraction < 1.0:
+            raise ValueError(f"hole_fraction must be in [0, 1), got {self.hole_fraction!r}")
+        if not self.hole_blob_px > 0:
+            raise ValueError(f"hole_blob_px must be > 0, got {self.hole_blob_px!r}")
+        if self.distractor is None:
+            return
+        if self.distractor not in DISTRACTOR_DEFAULTS:
+            raise ValueError(f"distractor must be None or one of {sorted(DISTRACTOR_DEFAULTS)}, "
+                             f"got {self.distractor!r}")
+        size, height = DISTRACTOR_DEFAULTS[self.distractor]
+        if self.distractor_size_m is not None:
+            v = self.distractor_size_m
+            size = ((float(v),) * 2 if np.ndim(v) == 0 else tuple(float(x) for x in v))
+        if self.distractor_height_m is not None:
+            height = float(self.distractor_height_m)
+        if len(size) != 2 or min(size) <= 0:
+            raise ValueError(f"distractor_size_m must be one or two sizes > 0, m, got {size!r}")
+        if self.distractor == "turntable" and size[0] != size[1]:
+            raise ValueError(f"a turntable is round: distractor_size_m must be one diameter, "
+                             f"got {size!r}")
+        if not 0.0 < height < self.camera_height_m:
+            raise ValueError(f"distractor_height_m must be in (0, camera_height_m), got {height!r}")
+        if not self.distractor_gap_m >= 0:
+            raise ValueError(f"distractor_gap_m must be >= 0, got {self.distractor_gap_m!r}")
+        object.__setattr__(self, "distractor_size_m", size)
+        object.__setattr__(self, "distractor_height_m", height)
 
     @property
     def K(self) -> np.ndarray:
@@ -616,10 +716,56 @@ def _place_objects(meshes: dict[str, trimesh.Trimesh], params: RenderParams,
 
 
 def scene_layout(params: RenderParams) -> Layout:
-    """The :class:`~graspforge.stages.frame.Layout` of the params' table and bin."""
+    """The :class:`~graspforge.stages.frame.Layout` of the params' table, bin (``bin_height``
+    0: none) and distractor."""
     return Layout(table_z=float(params.table_z), bin_center=np.array(params.bin_center),
                   bin_inner=np.array(params.bin_inner), bin_height=float(params.bin_height),
-                  bin_wall=float(params.bin_wall))
+                  bin_wall=float(params.bin_wall), distractor=distractor_geometry(params))
+
+
+def distractor_geometry(params: RenderParams) -> tuple | None:
+    """Where the params' distractor stands: ``(kind code, x, y, size_x, size_y, height)``
+    (:attr:`~graspforge.stages.frame.Layout.distractor`), or None without one.
+
+    Placement (choice, no random draw): the ray through the right image border at the
+    principal row (pixel column ``width − 0.5``, row ``cy``) meets the plane of the
+    distractor's top (``table_z + height``) at ``P``; the footprint is centred at ``P`` (its
+    top straddles the right border, half of it in view), pushed further along base +x (the
+    camera's x axis, the image's right at every tilt) when needed so that it keeps
+    ``distractor_gap_m`` to the outer face of the +x bin wall (the same with no bin: the
+    placement rectangle plus ``bin_wall``). A distractor pushed that way may show only its
+    inner side face (a robot base taller than the camera's view at that distance).
+    """
+    if params.distractor is None:
+        return None
+    sx, sy = params.distractor_size_m
+    hgt = float(params.distractor_height_m)
+    cam = camera_pose(params)
+    K = params.K
+    d = cam[:3, :3] @ (np.linalg.inv(K) @ np.array([params.width - 0.5, K[1, 2], 1.0]))
+    c = cam[:3, 3]
+    top = float(params.table_z) + hgt
+    if not d[2] < 0:
+        raise ValueError("the right image border does not look down: no distractor position")
+    p = c + ((top - c[2]) / d[2]) * d
+    x_min = (params.bin_center[0] + 0.5 * params.bin_inner[0] + params.bin_wall
+             + params.distractor_gap_m + 0.5 * sx)
+    code = Layout.DISTRACTOR_KINDS.index(params.distractor) + 1
+    return (float(code), float(max(p[0], x_min)), float(p[1]), float(sx), float(sy), hgt)
+
+
+def distractor_mesh(layout: Layout) -> trimesh.Trimesh | None:
+    """The distractor of a layout as a base-frame mesh (its bottom on the table), or None: a
+    turntable is a vertical cylinder of 64 facets around, a robot base a vertical box."""
+    if layout.distractor is None:
+        return None
+    _, x, y, sx, sy, hgt = layout.distractor
+    tf = np.eye(4)
+    tf[:3, 3] = (x, y, float(layout.table_z) + 0.5 * hgt)
+    if layout.distractor_kind == "turntable":
+        return trimesh.creation.cylinder(radius=0.5 * sx, height=hgt,
+                                         sections=_TURNTABLE_SECTIONS, transform=tf)
+    return trimesh.creation.box(extents=(sx, sy, hgt), transform=tf)
 
 
 def bin_walls(layout: Layout) -> trimesh.Trimesh:
@@ -659,7 +805,7 @@ def _table_quad(params: RenderParams) -> tuple[np.ndarray, np.ndarray]:
 
 
 #: Owner codes of non-object faces (objects are 1..N).
-_BIN, _TABLE = -1, -2
+_BIN, _TABLE, _DISTRACTOR = -1, -2, -3
 
 
 def _build_scene(placed, params: RenderParams):
@@ -674,11 +820,18 @@ def _build_scene(placed, params: RenderParams):
         normals.append(np.asarray(mesh.face_normals, dtype=np.float64) @ R.T)
         owner.append(np.full(len(mesh.faces), k, dtype=np.int16))
         off += len(v)
-    wv, wf, wn = _wall_arrays(float(params.table_z), params.bin_center, params.bin_inner,
-                              float(params.bin_height), float(params.bin_wall))
+    parts = []
+    if params.bin_height > 0:
+        wv, wf, wn = _wall_arrays(float(params.table_z), params.bin_center, params.bin_inner,
+                                  float(params.bin_height), float(params.bin_wall))
+        parts.append((wv, wf, wn, _BIN))
     tv, tf = _table_quad(params)
-    for v, f, n, code in ((wv, wf, wn, _BIN),
-                          (tv, tf, np.tile([0.0, 0.0, 1.0], (2, 1)), _TABLE)):
+    parts.append((tv, tf, np.tile([0.0, 0.0, 1.0], (2, 1)), _TABLE))
+    dm = distractor_mesh(scene_layout(params))
+    if dm is not None:
+        parts.append((np.asarray(dm.vertices, dtype=np.float64), np.asarray(dm.faces),
+                      np.asarray(dm.face_normals, dtype=np.float64), _DISTRACTOR))
+    for v, f, n, code in parts:
         verts.append(v)
         faces.append(f + off)
         normals.append(n)
@@ -721,6 +874,7 @@ def _shade(tri, t, d, nrm, label, placed, params: RenderParams, light: np.ndarra
     chk = (np.floor(px[tab] / 0.05) + np.floor(py[tab] / 0.05)).astype(np.int64) & 1
     albedo[tab] = np.where(chk[:, None] == 1, [0.62, 0.55, 0.46], [0.52, 0.46, 0.38])
     albedo[label == _BIN] = [0.35, 0.42, 0.55]
+    albedo[label == _DISTRACTOR] = [0.5, 0.5, 0.5]
     for k, (oid, _, pose) in enumerate(placed, start=1):
         sel = np.flatnonzero(label == k)
         if len(sel) == 0:
@@ -793,6 +947,46 @@ def add_sensor_noise(depth: np.ndarray, *, reflective: np.ndarray | None, params
     return out.astype(np.float32)
 
 
+def add_depth_holes(depth: np.ndarray, *, params: RenderParams,
+                    rng: np.random.Generator) -> np.ndarray:
+    """Structured-light style dropouts: remove ``hole_fraction`` of the valid pixels as blobs.
+
+    A white-noise image (``rng.standard_normal((H, W))``) is smoothed with
+    ``scipy.ndimage.gaussian_filter`` (σ = ``hole_blob_px``, ``mode="reflect"``); the
+    ``round(hole_fraction · n_valid)`` valid pixels where the smoothed field is highest become
+    NaN (the field thresholded at its ``1 − hole_fraction`` quantile over the valid pixels):
+    exactly that share of the valid pixels, in spatially correlated blobs whose size scales
+    with ``hole_blob_px``, independent of the scene content.
+
+    Parameters
+    ----------
+    depth : float (H, W)
+        Depth, m, NaN = invalid (the output of :func:`add_sensor_noise`).
+    params : RenderParams
+        ``hole_fraction``, ``hole_blob_px``.
+    rng : numpy.random.Generator
+        One ``standard_normal((H, W))`` draw if ``hole_fraction > 0``, none otherwise.
+
+    Returns
+    -------
+    float32 (H, W)
+        A copy with the holes; ``depth`` as float32 when ``hole_fraction == 0``.
+    """
+    out = np.array(depth, dtype=np.float32)
+    if params.hole_fraction <= 0:
+        return out
+    from scipy.ndimage import gaussian_filter
+
+    field = gaussian_filter(rng.standard_normal(out.shape), sigma=float(params.hole_blob_px),
+                            mode="reflect")
+    idx = np.flatnonzero(np.isfinite(out))
+    k = int(round(float(params.hole_fraction) * len(idx)))
+    if k > 0:
+        vals = field.reshape(-1)[idx]
+        out.reshape(-1)[idx[np.argpartition(-vals, k - 1)[:k]]] = np.nan
+    return out
+
+
 # --------------------------------------------------------------------------- the scene
 
 
@@ -823,8 +1017,9 @@ def render_scene(meshes: dict[str, trimesh.Trimesh], *, scene_id: str, params: R
     Frame
         ``color`` uint8 (H, W, 3); ``depth`` float32 (H, W), noisy, NaN holes; ``masks`` int16
         (H, W), k ≥ 1 for ``objects[k − 1]`` (placed objects only: an object that does not fit
-        is dropped), 0 for bin, table and misses; ``objects`` with poses object → base;
-        ``layout``; ``cam_to_base``; ``K``.
+        is dropped), 0 for bin, table, distractor and misses; ``objects`` with poses object →
+        base (the distractor is not an object); ``layout`` (with the distractor);
+        ``cam_to_base``; ``K``.
 
     Raises
     ------
@@ -864,6 +1059,7 @@ def render_scene(meshes: dict[str, trimesh.Trimesh], *, scene_id: str, params: R
     np.rint(rgb, out=rgb)
     np.clip(rgb, 0, 255, out=rgb)
     color = rgb.astype(np.uint8).reshape(h, w, 3)
+    noisy = add_depth_holes(noisy, params=params, rng=rng)  # last: draws after the colour noise
     tm["noise"] = time.perf_counter() - t4
     if timings is not None:
         timings.update(tm)

@@ -11,6 +11,7 @@ from graspforge.schemas import CANDIDATE_LABELS, CANDIDATES
 from graspforge.stages.candidate_labels import LabelParams, label_candidates
 from graspforge.stages.errors import BadInput
 from graspforge.stages.frame import Frame, Layout, SceneObject
+from graspforge.stages.render import RenderParams, render_scene
 from graspforge.stages.robustness import RobustnessParams, label_robustness
 
 LAYOUT = Layout(table_z=0.0, bin_center=np.array([0.5, 0.0]), bin_inner=np.array([0.3, 0.4]),
@@ -48,7 +49,9 @@ def cands(rows, fid="f0"):
             "center": v3(c), "axis": v3(v), "approach": v3(a),
             "center_base": v3(c), "axis_base": v3(v), "approach_base": v3(a),
             "object_index": pa.array([r[4] for r in rows], pa.int32()),
-            "score": pa.array(np.ones(n))}
+            "score": pa.array(np.ones(n)),
+            "instance": pa.array([max(r[4], 0) for r in rows], pa.int32()),
+            "valid_depth_fraction": pa.array(np.ones(n))}
     return pa.Table.from_pydict(cols, schema=CANDIDATES.schema)
 
 
@@ -185,3 +188,75 @@ def test_real_frame_and_bad_input():
     with pytest.raises(ValueError):
         LabelParams(robustness=RobustnessParams(max_opening_m=0.1))
     assert run(frame([("box", pose((0.5, 0, 0.025)))]), cands([]), ) == []
+
+
+def _with_distractor(code, x, y, sx, sy, h, layout=LAYOUT):
+    return Layout(layout.table_z, layout.bin_center, layout.bin_inner, layout.bin_height,
+                  layout.bin_wall, distractor=(code, x, y, sx, sy, h))
+
+
+def test_distractor_is_an_obstacle():
+    # a turntable (r = 0.12 m, top 0.08 m) beside the bin (outer +x wall face at x = 0.66)
+    tt = _with_distractor(1, 0.80, 0.0, 0.24, 0.24, 0.08)
+    on_top = ((0.80, 0.0, 0.07), (1, 0, 0), DOWN, 0.07, 0)  # 1 cm below its top surface
+    assert not run(frame([], layout=tt), cands([on_top]))[0]["collision_free"]
+    assert run(frame([], layout=LAYOUT), cands([on_top]))[0]["collision_free"]
+    # above its top: free; it is a cylinder, not its bounding box: fingers dipping beside it at
+    # 45 degrees (0.145 m from its axis, inside the square) are free, at 0.10 m they hit it
+    above = ((0.80, 0.0, 0.096), (1, 0, 0), DOWN, 0.07, 0)
+    diag = np.array([-1.0, 1.0, 0.0]) / math.sqrt(2)
+    out = run(frame([], layout=tt), cands([
+        above,
+        ((0.80 + 0.145 / math.sqrt(2), 0.145 / math.sqrt(2), 0.06), diag, DOWN, 0.01, 0),
+        ((0.80 + 0.10 / math.sqrt(2), 0.10 / math.sqrt(2), 0.06), diag, DOWN, 0.01, 0)]))
+    assert [r["collision_free"] for r in out] == [True, True, False]
+    # a robot base column (x 0.785..0.935, 0.35 m tall) beside a box on a table without bin
+    # (the palm would reach the bin wall otherwise): grasping the box across x puts the +x
+    # finger into the column, across y the gripper stays clear of it
+    table_only = Layout(0.0, LAYOUT.bin_center, LAYOUT.bin_inner, 0.0, LAYOUT.bin_wall)
+    rb = _with_distractor(2, 0.86, 0.0, 0.15, 0.15, 0.35, layout=table_only)
+    box = [("box", pose((0.745, 0, 0.025)))]
+    across_x = ((0.745, 0.0, 0.025), (1, 0, 0), DOWN, 0.07, 1)
+    across_y = ((0.745, 0.0, 0.025), (0, 1, 0), DOWN, 0.07, 1)
+    hit, clear = run(frame(box, layout=rb), cands([across_x, across_y]))
+    assert not hit["collision_free"] and not hit["feasible"] and hit["pfc"] > 0.9
+    assert clear["collision_free"]
+    assert run(frame(box, layout=table_only), cands([across_x]))[0]["collision_free"]
+
+
+def test_tabletop_layout_has_no_walls():
+    # the box 5 mm from where the -x wall would be (see test_bin_wall_and_table_collide)
+    near_wall = cands([((0.38, 0.0, 0.025), (1, 0, 0), DOWN, 0.07, 1)])
+    tabletop = Layout(0.0, LAYOUT.bin_center, LAYOUT.bin_inner, 0.0, LAYOUT.bin_wall)
+    assert not run(frame([("box", pose((0.38, 0, 0.025)))]), near_wall)[0]["collision_free"]
+    assert run(frame([("box", pose((0.38, 0, 0.025)))], layout=tabletop),
+               near_wall)[0]["collision_free"]
+
+
+def test_candidate_on_a_rendered_turntable_top_collides():
+    meshes = {"box": BOX}
+    p = RenderParams(width=320, height=240, fx=300.0, fy=300.0, distractor="turntable",
+                     noise_a=0.0, noise_b=0.0, edge_hole_prob=0.0, reflective_hole_prob=0.0,
+                     color_noise=0.0)
+    f = render_scene(meshes, scene_id="tt", params=p, rng=np.random.default_rng(0))
+    code, x, y, _, _, hgt = f.layout.distractor
+    assert code == 1 and len(f.objects) == 1
+    # a pixel of the turntable top: back-project every pixel with K and cam_to_base
+    h, w = f.depth.shape
+    uu, vv = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+    pc = np.stack([(uu - f.K[0, 2]) / f.K[0, 0], (vv - f.K[1, 2]) / f.K[1, 1],
+                   np.ones_like(uu)], axis=-1) * f.depth[..., None]
+    P = pc @ f.cam_to_base[:3, :3].T + f.cam_to_base[:3, 3]
+    top = (np.abs(P[..., 2] - hgt) < 1e-6) & (np.hypot(P[..., 0] - x, P[..., 1] - y) < 0.08)
+    assert top.sum() > 50 and (f.masks[top] == 0).all()
+    hits = np.argwhere(top)
+    iv, iu = hits[len(hits) // 2]
+    centre = P[iv, iu] - np.array([0.0, 0.0, 0.01])  # 1 cm below the surface, top-down
+    tbl = cands([(tuple(centre), (1, 0, 0), DOWN, 0.05, int(f.masks[iv, iu]))], fid="tt")
+    [r] = label_candidates(f, tbl, meshes, rng=np.random.default_rng(0)).to_pylist()
+    assert r["object_id"] is None and r["collision_free"] is False and not r["feasible"]
+    # the same candidate without the distractor in the layout is free
+    f.layout = Layout(f.layout.table_z, f.layout.bin_center, f.layout.bin_inner,
+                      f.layout.bin_height, f.layout.bin_wall)
+    [r] = label_candidates(f, tbl, meshes, rng=np.random.default_rng(0)).to_pylist()
+    assert r["collision_free"] is True

@@ -179,7 +179,9 @@ def test_make_candidates_matches_generated():
     again = make_candidates(fr, arr(tab, "u"), arr(tab, "v"), arr(tab, "angle"),
                             arr(tab, "opening"), grasp_depth_m=p.grasp_depth_m,
                             min_center_height_m=p.min_center_height_m, score=arr(tab, "score"))
-    assert again.equals(tab)
+    # the segmentation columns are generate_candidates' own (make_candidates does not segment)
+    own = ["instance", "valid_depth_fraction"]
+    assert again.drop_columns(own).equals(tab.drop_columns(own))
     # the defaults: a plain 1 cm offset below the surface, no clamp
     plain = make_candidates(fr, arr(tab, "u"), arr(tab, "v"), arr(tab, "angle"), 0.04)
     drop = column_vec3(tab, "center_base")[:, 2] - column_vec3(plain, "center_base")[:, 2]

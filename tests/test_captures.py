@@ -320,3 +320,303 @@ def test_spec_rejects_unknown_format_or_convention():
     with pytest.raises(ValueError):
         CaptureSpec(format="png", invalid="minus_one")
     assert CaptureSpec(format="png", K=[1, 2, 3, 4]).K == (1, 2, 3, 4)  # YAML lists → tuples
+
+
+# --------------------------------------------------------------------------- load_frame: npy,
+# resampled colour, workspaces, object masks (GraspNet and RealSense frames, files in tmp_path)
+
+from graspforge.stages.captures import (  # noqa: E402
+    box_px_mask,
+    load_frame,
+    load_npy_frame,
+    polygon_mask,
+    segmask_instances,
+)
+
+GN = CAPS / "graspnet_example"
+# a camera 0.7 m above the base origin, tilted 20° about its x axis: generic, so no base-frame
+# coordinate of a millimetre depth lies exactly on a box face
+_TH = np.radians(20.0)
+_T_GN = np.array([[1.0, 0.0, 0.0, 0.02],
+                  [0.0, -np.cos(_TH), np.sin(_TH), 0.05],
+                  [0.0, -np.sin(_TH), -np.cos(_TH), 0.7],
+                  [0.0, 0.0, 0.0, 1.0]])
+
+
+def _gn_spec(**kw):
+    K, units = _camera(GN)
+    return CaptureSpec(format="png", depth_units_per_meter=units, invalid="zero",
+                       K=tuple(K.ravel()), **kw)
+
+
+@pytest.fixture(scope="module")
+def gn_files():
+    if not GN.is_dir():
+        pytest.skip("../shared/data/captures/graspnet_example not present")
+    return {"color": (GN / "color.png").read_bytes(), "depth": (GN / "depth.png").read_bytes()}
+
+
+@needs_data
+def test_graspnet_workspace_mask_is_the_mask_files_nonzero_pixels(gn_files):
+    files = {**gn_files, "workspace_mask": (GN / "workspace_mask.png").read_bytes()}
+    f = load_frame(files, frame_id="gn", spec=_gn_spec(workspace=("mask",)),
+                   rng=np.random.default_rng(0))
+    expect = np.array(Image.open(GN / "workspace_mask.png")) != 0
+    assert f.workspace.dtype == bool and f.workspace.shape == (720, 1280)
+    np.testing.assert_array_equal(f.workspace, expect)
+    assert 0 < expect.sum() < expect.size
+    assert f.info == {"workspace_source": "mask", "pose_source": "support"}
+    assert f.masks is None and "color_resampled" not in f.info
+    # without a declared workspace the loader leaves it to the support stage
+    g = load_frame(gn_files, frame_id="gn", spec=_gn_spec(cam_to_base=tuple(_T_GN.ravel())))
+    assert g.workspace is None and g.info == {"pose_source": "declared"}
+    np.testing.assert_array_equal(g.cam_to_base, _T_GN)
+    # a mask of another size than the depth is refused, naming both sizes
+    small = io.BytesIO()
+    Image.fromarray(expect[::2, ::2]).save(small, format="PNG")
+    with pytest.raises(BadInput, match="640x360 but depth is 1280x720"):
+        load_frame({**gn_files, "workspace_mask": small.getvalue()}, frame_id="gn",
+                   spec=_gn_spec(workspace=("mask",), cam_to_base=tuple(_T_GN.ravel())))
+
+
+@needs_data
+def test_graspnet_polygon_and_box_px_select_the_expected_pixels(gn_files):
+    T = tuple(_T_GN.ravel())
+    u0, v0, u1, v1 = 100, 50, 300, 250
+    box = load_frame(gn_files, frame_id="b", spec=_gn_spec(workspace=("box_px", (u0, v0, u1, v1)),
+                                                           cam_to_base=T))
+    assert box.info["workspace_source"] == "box_px"
+    assert box.workspace.sum() == (u1 - u0 + 1) * (v1 - v0 + 1)  # inclusive
+    assert box.workspace[v0, u0] and box.workspace[v1, u1]
+    assert not box.workspace[v0 - 1, u0] and not box.workspace[v1, u1 + 1]
+    # the same rectangle as a polygon through the pixel edges is the same set of pixels
+    rect = ((u0 - 0.5, v0 - 0.5), (u1 + 0.5, v0 - 0.5), (u1 + 0.5, v1 + 0.5), (u0 - 0.5, v1 + 0.5))
+    poly = load_frame(gn_files, frame_id="p", spec=_gn_spec(workspace=("polygon", rect), cam_to_base=T))
+    assert poly.info["workspace_source"] == "polygon"
+    np.testing.assert_array_equal(poly.workspace, box.workspace)
+    # integer corners: the half-open rule gives exactly the area in pixels, taking the centres
+    # on the left and top edges and leaving those on the right and bottom ones
+    half_open = polygon_mask([[u0, v0], [u1, v0], [u1, v1], [u0, v1]], (720, 1280))
+    assert half_open.sum() == (u1 - u0) * (v1 - v0)
+    assert half_open[v0, u0] and not half_open[v0, u1] and not half_open[v1, u0]
+    np.testing.assert_array_equal(half_open, box_px_mask((u0, v0, u1 - 1, v1 - 1), (720, 1280)))
+    # a box partly outside the image is clipped
+    edge = load_frame(gn_files, frame_id="e", spec=_gn_spec(workspace=("box_px", (1200, 700, 1500, 900)),
+                                                            cam_to_base=T))
+    assert edge.workspace.sum() == 80 * 20
+    # one wholly outside selects nothing: refused with a reason
+    with pytest.raises(BadInput, match="selects no pixel"):
+        load_frame(gn_files, frame_id="o", spec=_gn_spec(workspace=("box_px", (2000, 0, 2100, 10)),
+                                                         cam_to_base=T))
+
+
+def test_polygon_mask_agrees_with_matplotlib_and_is_even_odd():
+    from matplotlib.path import Path as MplPath
+
+    h, w = 240, 320
+    uu, vv = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+    pts = np.stack([uu.ravel(), vv.ravel()], axis=1)
+    # simple polygons (vertices off the pixel grid, so no centre is on an edge): as matplotlib
+    tri = np.array([[20.3, 30.7], [290.1, 40.2], [60.6, 210.9]])
+    quad = np.array([[30.2, 20.6], [280.7, 35.1], [250.3, 220.8], [45.9, 200.2]])  # clockwise
+    for poly in (tri, quad, quad[::-1]):
+        expect = MplPath(poly).contains_points(pts).reshape(h, w)
+        np.testing.assert_array_equal(polygon_mask(poly, (h, w)), expect)
+        assert 1000 < expect.sum() < expect.size
+    # a pentagram: by the even-odd rule its central pentagon is outside, its five tips inside
+    ang = np.radians(90 + 144 * np.arange(5))
+    star = np.stack([160.3 + 100 * np.cos(ang), 120.2 - 100 * np.sin(ang)], axis=1)
+    m = polygon_mask(star, (h, w))
+    assert not m[120, 160]
+    tips = np.stack([160.3 + 80 * np.cos(np.radians(90 + 72 * np.arange(5))),
+                     120.2 - 80 * np.sin(np.radians(90 + 72 * np.arange(5)))], axis=1)
+    assert all(m[int(round(v)), int(round(u))] for u, v in tips)
+    with pytest.raises(BadInput, match="at least 3"):
+        polygon_mask([[0, 0], [5, 5]], (h, w))
+
+
+@needs_data
+def test_graspnet_metric_box_selects_the_pixels_whose_base_points_are_inside(gn_files):
+    box = ((-0.15, 0.12), (-0.25, 0.1), (-0.02, 0.08))
+    f = load_frame(gn_files, frame_id="m", spec=_gn_spec(workspace=("box", box),
+                                                         cam_to_base=tuple(_T_GN.ravel())))
+    assert f.info["workspace_source"] == "box" and f.info["pose_source"] == "declared"
+    # independent back-projection: p = z ((u - cx) / fx, (v - cy) / fy, 1)
+    K = f.K
+    z = f.depth.astype(np.float64)
+    v, u = np.mgrid[0:z.shape[0], 0:z.shape[1]].astype(np.float64)
+    p = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=-1)
+    pb = np.einsum("ij,hwj->hwi", _T_GN[:3, :3], p) + _T_GN[:3, 3]
+    b = np.array(box)
+    with np.errstate(invalid="ignore"):
+        expect = np.all((pb >= b[:, 0]) & (pb <= b[:, 1]), axis=-1) & np.isfinite(z)
+    np.testing.assert_array_equal(f.workspace, expect)
+    valid = np.isfinite(z)
+    assert 1000 < expect.sum() < 0.9 * valid.sum()  # a real subset
+    assert not f.workspace[~valid].any()  # invalid depth is outside
+    # no declared pose: refused (the estimated base frame is not the robot's)
+    with pytest.raises(BadInput, match="needs cam_to_base"):
+        load_frame(gn_files, frame_id="m", spec=_gn_spec(workspace=("box", box)))
+
+
+@needs_data
+def test_colour_at_twice_the_depth_size_is_box_resampled(gn_files):
+    raw = np.array(Image.open(GN / "depth.png"))
+    half = raw[::2, ::2]  # a 640x360 depth of the same field of view (16:9)
+    K, units = _camera(GN)
+    Kh = K.copy()
+    Kh[:2] *= 0.5  # the depth image's intrinsics
+    spec = CaptureSpec(format="png", depth_units_per_meter=units, invalid="zero",
+                       K=tuple(Kh.ravel()), cam_to_base=tuple(_T_GN.ravel()))
+    f = load_frame({"color": gn_files["color"], "depth": _png(half)}, frame_id="r", spec=spec)
+    assert f.info["color_resampled"] == "1280x720->640x360"
+    assert f.color.shape == (360, 640, 3) and f.color.dtype == np.uint8
+    c = np.array(Image.open(GN / "color.png")).astype(np.float64)
+    block = c.reshape(360, 2, 640, 2, 3).mean(axis=(1, 3))
+    assert np.abs(f.color - block).max() <= 1.0  # 2x2 block mean, rounded
+    np.testing.assert_array_equal(np.isfinite(f.depth), half > 0)
+    np.testing.assert_array_equal(f.K, Kh)
+    # enlarging (bilinear) is recorded too
+    small = Image.open(GN / "color.png").resize((640, 360), Image.Resampling.BOX)
+    buf = io.BytesIO()
+    small.save(buf, format="PNG")
+    g = load_frame({"color": buf.getvalue(), "depth": gn_files["depth"]}, frame_id="e",
+                   spec=_gn_spec(cam_to_base=tuple(_T_GN.ravel())))
+    assert g.info["color_resampled"] == "640x360->1280x720" and g.color.shape == (720, 1280, 3)
+    # a 4:3 colour with the 16:9 depth is refused, naming both sizes
+    four3 = io.BytesIO()
+    Image.open(GN / "color.png").resize((640, 480)).save(four3, format="PNG")
+    with pytest.raises(BadInput, match=r"colour is 640x480 but depth is 1280x720.*aspect ratios differ"):
+        load_frame({"color": four3.getvalue(), "depth": gn_files["depth"]}, frame_id="x",
+                   spec=_gn_spec(cam_to_base=tuple(_T_GN.ravel())))
+
+
+def test_npz_colour_of_another_resolution_is_resampled():
+    depth = np.full((20, 30), 0.5, np.float32)
+    color = np.random.default_rng(3).integers(0, 256, (40, 60, 3), dtype=np.uint8)
+    data = _npz(depth=depth, image=color, K=np.array(_K9).reshape(3, 3))
+    f = load_frame({"npz": data}, frame_id="n", spec=CaptureSpec(format="npz"))
+    assert f.info["color_resampled"] == "60x40->30x20" and f.color.shape == (20, 30, 3)
+    block = color.astype(float).reshape(20, 2, 30, 2, 3).mean(axis=(1, 3))
+    assert np.abs(f.color - block).max() <= 1.0
+
+
+RS_NPZ = RS / "npz" / "cheezit.npz"
+
+
+def _rs_to_npy(folder, n=0):
+    """A RealSense npz frame as the bin-picking files depth_N.npy (float32 m) + color_N.png."""
+    folder.mkdir(parents=True, exist_ok=True)
+    with np.load(RS_NPZ) as z:
+        depth, image, K = z["depth"], z["image"], z["K"]
+    np.save(folder / f"depth_{n}.npy", depth)
+    Image.fromarray(image).save(folder / f"color_{n}.png")
+    return depth, image, K
+
+
+@needs_data
+def test_npy_depth_loads_identical_to_its_source(tmp_path):
+    depth, image, K = _rs_to_npy(tmp_path)
+    spec = CaptureSpec(format="npy", K=tuple(K.ravel()))
+    files = {"color": (tmp_path / "color_0.png").read_bytes(),
+             "depth": (tmp_path / "depth_0.npy").read_bytes()}
+    f = load_frame(files, frame_id="npy", spec=spec, rng=np.random.default_rng(0))
+    assert depth.dtype == np.float32 and np.isnan(depth).any()
+    np.testing.assert_array_equal(f.depth, depth)  # NaN where the source is NaN
+    np.testing.assert_array_equal(f.color, image)
+    np.testing.assert_array_equal(f.K, K)
+    assert f.info == {"pose_source": "support"}
+    g = load_npy_frame(files["color"], files["depth"], frame_id="npy", spec=spec,
+                       rng=np.random.default_rng(0))
+    np.testing.assert_array_equal(g.depth, f.depth)
+    np.testing.assert_array_equal(g.cam_to_base, f.cam_to_base)
+    # invalid = NaN or <= 0; an (H, W, 1) array is accepted
+    d2 = depth.copy()
+    d2[:5] = 0.0
+    d2[5:10] = -1.0
+    buf = io.BytesIO()
+    np.save(buf, d2[..., None])
+    h = load_frame({**files, "depth": buf.getvalue()}, frame_id="z", spec=spec)
+    assert np.isnan(h.depth[:10]).all()
+    np.testing.assert_array_equal(h.depth[10:], depth[10:])
+
+
+def test_npy_broken_inputs_are_refused():
+    spec = CaptureSpec(format="npy", K=_K9)
+    d = io.BytesIO()
+    np.save(d, np.full((20, 30), 0.5, np.float32))
+    color = _png(_GOOD_COLOR)
+    with pytest.raises(BadInput, match="no intrinsics"):
+        load_npy_frame(color, d.getvalue(), frame_id="k", spec=CaptureSpec(format="npy"))
+    with pytest.raises(BadInput, match="format: npz"):
+        load_npy_frame(color, _npz(depth=np.ones((20, 30))), frame_id="z", spec=spec)
+    with pytest.raises(BadInput, match="truncated"):
+        load_npy_frame(color, d.getvalue()[:200], frame_id="t", spec=spec)
+    o = io.BytesIO()
+    np.save(o, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    with pytest.raises(BadInput, match="pickle"):
+        load_npy_frame(color, o.getvalue(), frame_id="o", spec=spec)
+    with pytest.raises(BadInput, match="not an .npy"):
+        load_npy_frame(color, b"garbage" * 10, frame_id="g", spec=spec)
+    with pytest.raises(BadInput, match="missing: depth"):
+        load_frame({"color": color}, frame_id="m", spec=spec)
+
+
+def _blob_png(a) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(a).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def test_segmask_instances_binary_components_and_values():
+    a = np.zeros((40, 50), np.uint8)
+    a[2:10, 30:45] = 255  # first in raster order → instance 1
+    a[20:35, 5:15] = 255
+    m = segmask_instances(_blob_png(a), (40, 50))
+    assert m.dtype == np.int16 and sorted(np.unique(m)) == [0, 1, 2]
+    assert (m[2:10, 30:45] == 1).all() and (m[20:35, 5:15] == 2).all() and (m[a == 0] == 0).all()
+    # 8-connected: touching at a corner is one instance
+    b = np.zeros((10, 10), np.uint8)
+    b[1:4, 1:4] = 1
+    b[4:7, 4:7] = 1
+    assert segmask_instances(_blob_png(b), (10, 10)).max() == 1
+    # distinct values are instances, numbered by value even where a value is in two pieces
+    c = np.zeros((40, 50), np.uint8)
+    c[0:5, 0:5] = 7
+    c[30:35, 40:45] = 7
+    c[10:20, 10:20] = 3
+    mc = segmask_instances(_blob_png(c), (40, 50))
+    assert sorted(np.unique(mc)) == [0, 1, 2]
+    assert (mc[10:20, 10:20] == 1).all() and (mc[0:5, 0:5] == 2).all() and (mc[30:35, 40:45] == 2).all()
+    # 16-bit label images work; other sizes and JPEGs are refused
+    assert segmask_instances(_blob_png(c.astype(np.uint16) * 1000), (40, 50)).max() == 2
+    with pytest.raises(BadInput, match="50x40 but depth is 60x40"):
+        segmask_instances(_blob_png(c), (40, 60))
+    jpg = io.BytesIO()
+    Image.fromarray(c).save(jpg, format="JPEG")
+    with pytest.raises(BadInput, match="JPEG"):
+        segmask_instances(jpg.getvalue(), (40, 50))
+
+
+@needs_data
+def test_segmask_of_a_real_frame_through_load_frame(tmp_path):
+    depth, image, K = _rs_to_npy(tmp_path)
+    seg = np.zeros(depth.shape, np.uint8)
+    seg[100:180, 200:300] = 255
+    seg[300:400, 400:500] = 255
+    files = {"color": (tmp_path / "color_0.png").read_bytes(),
+             "depth": (tmp_path / "depth_0.npy").read_bytes(), "masks": _blob_png(seg)}
+    spec = CaptureSpec(format="npy", K=tuple(K.ravel()), masks="segmask",
+                       cam_to_base=tuple(np.eye(4).ravel()))
+    f = load_frame(files, frame_id="s", spec=spec)
+    assert f.masks.dtype == np.int16 and f.masks.max() == 2
+    assert f.info == {"masks_source": "segmask", "pose_source": "declared"}
+    np.testing.assert_array_equal(f.masks > 0, seg > 0)
+    vals = seg.copy()
+    vals[100:180, 200:300] = 7
+    vals[300:400, 400:500] = 3
+    g = load_frame({**files, "masks": _blob_png(vals)}, frame_id="s", spec=spec)
+    assert (g.masks[300:400, 400:500] == 1).all() and (g.masks[100:180, 200:300] == 2).all()
+    del files["masks"]
+    with pytest.raises(BadInput, match="declares masks"):
+        load_frame(files, frame_id="s", spec=spec)

@@ -111,3 +111,188 @@ def test_catalog_api_lists_and_describes_sources():
     assert "011_banana" in entries.column("entry_id").to_pylist()
     with pytest.raises(KeyError, match="neither"):
         cat.describe("nope")
+
+
+# --------------------------------------------------------------------------- capture sources:
+# npy, workspace, masks (real frames copied into tmp_path)
+
+import shutil  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+
+import numpy as np  # noqa: E402
+from PIL import Image  # noqa: E402
+
+from graspforge.pipeline.registry import UnitContext, _frames, build_params, stages  # noqa: E402
+from tests.helpers import SHARED  # noqa: E402
+
+GN = SHARED / "captures" / "graspnet_example"
+RS = SHARED / "captures" / "realsense_tabletop"
+needs_captures = pytest.mark.skipif(not (GN.is_dir() and RS.is_dir()),
+                                    reason="../shared/data/captures not present")
+_T = [1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 0.8, 0, 0, 0, 1]  # looking down from 0.8 m
+
+
+def _capture_tree(root: Path) -> None:
+    """GraspNet's frame under gn/scene0/, a RealSense frame as npy files and as an npz."""
+    (root / "gn" / "scene0").mkdir(parents=True)
+    for f in ("color.png", "depth.png", "workspace_mask.png", "CAMERA.json"):
+        shutil.copyfile(GN / f, root / "gn" / ("scene0" if f != "CAMERA.json" else "") / f)
+    (root / "bins").mkdir()
+    with np.load(RS / "npz" / "cheezit.npz") as z:
+        np.save(root / "bins" / "depth_0.npy", z["depth"])
+        Image.fromarray(z["image"]).save(root / "bins" / "color_0.png")
+        seg = np.zeros(z["depth"].shape, np.uint8)
+    seg[100:180, 200:300] = 255
+    seg[300:400, 400:500] = 255
+    Image.fromarray(seg).save(root / "bins" / "segmask_0.png")
+    (root / "rs").mkdir()
+    shutil.copyfile(RS / "npz" / "cheezit.npz", root / "rs" / "cheezit.npz")
+
+
+def _sources() -> dict:
+    return {
+        "gn": {"kind": "captures", "format": "png", "depth": "gn/*/depth.png",
+               "color": "{dir}/color.png", "camera": "gn/CAMERA.json",
+               "workspace": {"mask": "{dir}/workspace_mask.png"}},
+        "bins": {"kind": "captures", "format": "npy", "depth": "bins/depth_*.npy",
+                 "color": "{dir}/color_{match}.png", "masks": "{dir}/segmask_{match}.png",
+                 "intrinsics": {"fx": 616.37, "fy": 616.2, "cx": 310.26, "cy": 236.6},
+                 "workspace": {"polygon": [[50, 40], [600, 40], [600, 440], [50, 440]]}},
+        "rs": {"kind": "captures", "format": "npz", "glob": "rs/*.npz", "depth_units": "m",
+               "cam_to_base": _T,
+               "workspace": {"box": {"x": [-0.3, 0.3], "y": [-0.3, 0.3], "z": [-0.05, 0.4]}}},
+        "rs_px": {"kind": "captures", "format": "npz", "glob": "rs/*.npz", "id": "px-{stem}",
+                  "workspace": {"box_px": [10, 20, 600, 460]}},
+    }
+
+
+@needs_captures
+def test_capture_keys_become_roles_paths_and_cache_keyed_settings(tmp_path):
+    _capture_tree(tmp_path)
+    spec = read_catalog(_write(tmp_path, {"sources": _sources()}))
+    fr = {e.source: e for e in spec.frames}
+    assert len(spec.frames) == 4
+    gn, bins, rs, px = fr["gn"], fr["bins"], fr["rs"], fr["rs_px"]
+    assert gn.roles == ("color", "depth", "workspace_mask")
+    assert gn.rel_paths == ("gn/scene0/color.png", "gn/scene0/depth.png", "gn/scene0/workspace_mask.png")
+    assert gn.rel_path == "gn/scene0/depth.png" and gn.workspace == ("mask",)
+    assert bins.format == "npy" and bins.roles == ("color", "depth", "masks")
+    assert bins.rel_paths == ("bins/color_0.png", "bins/depth_0.npy", "bins/segmask_0.png")
+    assert bins.rel_path == "bins/depth_0.npy" and bins.entry_id == "bins-depth_0"
+    assert dict(bins.capture)["masks"] == "segmask"
+    assert bins.workspace == ("polygon", ((50.0, 40.0), (600.0, 40.0), (600.0, 440.0), (50.0, 440.0)))
+    assert rs.roles == ("npz",) and rs.rel_path == "rs/cheezit.npz"
+    assert rs.workspace == ("box", ((-0.3, 0.3), (-0.3, 0.3), (-0.05, 0.4)))
+    assert px.workspace == ("box_px", (10, 20, 600, 460))
+    # the workspace is part of the capture settings, so of the cache key
+    for e in (gn, bins, rs, px):
+        assert dict(e.capture).get("workspace") == e.workspace
+        hash(e)
+    from graspforge.pipeline.plan import _entry_fingerprint
+
+    moved = _sources()
+    moved["rs_px"]["workspace"]["box_px"] = [10, 20, 600, 461]
+    px2 = next(e for e in read_catalog(_write(tmp_path, {"sources": moved})).frames if e.source == "rs_px")
+    assert _entry_fingerprint(px, "f") != _entry_fingerprint(px2, "f")
+    # the entry table of a capture source loads (nested settings as JSON text)
+    rows = Catalog(tmp_path / "catalog.yaml").load("bins").to_pylist()
+    assert rows[0]["roles"] == ["color", "depth", "masks"] and '"polygon"' in rows[0]["workspace"]
+
+
+@needs_captures
+def test_the_frames_adapter_reads_every_role(tmp_path):
+    _capture_tree(tmp_path)
+    spec = read_catalog(_write(tmp_path, {"sources": _sources()}))
+    fr = {e.source: e for e in spec.frames}
+    seen = {}
+    params = build_params(stages()["frames"], {})
+    for name in ("gn", "bins", "rs"):
+        out = _frames(UnitContext(entry=fr[name], params=params, rng=np.random.default_rng(0),
+                                  fingerprint="x", load_table=None, load_arrays=None))
+        seen[name] = (out.table.to_pylist()[0], out.arrays)
+    row, arrays = seen["gn"]
+    assert row["workspace_source"] == "mask" and row["pose_source"] == "support"
+    np.testing.assert_array_equal(arrays["workspace"].astype(bool),
+                                  np.array(Image.open(GN / "workspace_mask.png")) != 0)
+    row, arrays = seen["bins"]
+    assert row["masks_source"] == "segmask" and row["workspace_source"] == "polygon"
+    assert arrays["masks"].max() == 2 and arrays["workspace"].sum() == 550 * 400
+    with np.load(RS / "npz" / "cheezit.npz") as z:
+        np.testing.assert_array_equal(arrays["depth"], z["depth"])
+    row, arrays = seen["rs"]
+    assert row["workspace_source"] == "box" and row["pose_source"] == "declared"
+    assert 0 < arrays["workspace"].sum() < arrays["workspace"].size
+
+
+@pytest.mark.parametrize("change, expect", [
+    (("rs", "cam_to_base", None), "workspace.box needs cam_to_base: a metric box is in the robot base frame"),
+    (("rs_px", "workspace", {"box_px": [10, 20, 600, 460], "polygon": [[0, 0], [9, 0], [9, 9]]}),
+     "workspace must have exactly one of mask, polygon, box_px, box; got polygon, box_px"),
+    (("bins", "workspace", {"polygon": [[0, 0], [10, 10]]}),
+     "workspace.polygon needs at least 3 [u, v] pixel vertices (finite numbers); got 2 vertices"),
+    (("gn", "workspace", {"mask": "{dir}/table_mask.png"}),
+     "workspace mask 'gn/scene0/table_mask.png' (for gn/scene0/depth.png) does not exist"),
+    (("bins", "masks", "{dir}/seg_{match}.png"),
+     "object mask 'bins/seg_0.png' (for bins/depth_0.npy) does not exist"),
+    (("bins", "intrinsics", None), "format npy needs the depth image's intrinsics: add camera:"),
+    (("rs_px", "workspace", {"box_px": [600, 20, 10, 460]}), "u0 < u1 and v0 < v1"),
+    (("rs", "workspace", {"box": {"x": [0.3, -0.3], "y": [0, 1], "z": [0, 1]}}), "with lo < hi"),
+    (("rs_px", "workspace", {"circle": 3}), "workspace has unknown key(s) circle"),
+    (("gn", "color", "{dir}/colour.png"),
+     "colour file 'gn/scene0/colour.png' (for gn/scene0/depth.png) does not exist"),
+    (("bins", "depth", "bins/depth_?.npy"),
+     "{match} needs the depth glob's file name to hold exactly one '*'"),
+])
+@needs_captures
+def test_capture_source_problems_say_what_to_do(tmp_path, change, expect):
+    _capture_tree(tmp_path)
+    sources = _sources()
+    name, key, value = change
+    if value is None:
+        del sources[name][key]
+    else:
+        sources[name][key] = value
+    problems = [str(q) for q in validate_catalog(_write(tmp_path, {"sources": sources})).problems]
+    assert any(q.startswith(f"sources.{name}: ") and expect in q for q in problems), problems
+    assert all(q.startswith(f"sources.{name}") for q in problems), problems  # no collateral
+
+
+def test_every_problem_of_a_capture_source_is_reported(tmp_path):
+    p = _write(tmp_path, {"sources": {"c": {
+        "kind": "captures", "format": "npy", "depth": "nothing/*.npy", "color": "{dir}/{colour}.png",
+        "workspace": {"box": {"x": [0, 1], "y": [0, 1], "z": [0, 1]}}, "masks": 3,
+        "depth_units_per_meter": -1}}})
+    problems = " | ".join(str(q) for q in validate_catalog(p).problems)
+    for expect in ("format npy needs the depth image's intrinsics", "workspace.box needs cam_to_base",
+                   "masks is a template", "template '{dir}/{colour}.png' may use only",
+                   "depth_units_per_meter must be a positive number"):
+        assert expect in problems, problems
+
+
+@needs_captures
+def test_cli_catalog_validate_accepts_the_capture_keys(tmp_path):
+    _capture_tree(tmp_path)
+    cat = _write(tmp_path, {"sources": _sources()})
+    p = subprocess.run([sys.executable, "-m", "graspforge", "catalog", "validate", str(cat)],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "ok" in p.stdout and "4 real frame(s)" in p.stdout, p.stdout
+    bad = _sources()
+    del bad["rs"]["cam_to_base"]
+    p = subprocess.run([sys.executable, "-m", "graspforge", "catalog", "validate",
+                        str(_write(tmp_path, {"sources": bad}))], capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 2 and "workspace.box needs cam_to_base" in p.stdout, p.stdout
+
+
+@needs_captures
+def test_npy_takes_only_K_from_a_camera_file(tmp_path):
+    _capture_tree(tmp_path)
+    (tmp_path / "bins" / "CAMERA.json").write_text(
+        '{"fx": 616.37, "fy": 616.2, "cx": 310.26, "cy": 236.6, "depth_png_units_per_meter": 1000}')
+    sources = {"bins": {**_sources()["bins"], "camera": "bins/CAMERA.json"}}
+    del sources["bins"]["intrinsics"]
+    (e,) = read_catalog(_write(tmp_path, {"sources": sources})).frames
+    cap = dict(e.capture)
+    assert cap["K"][0] == 616.37 and "depth_units_per_meter" not in cap  # float metres stay metres

@@ -4,14 +4,17 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pyarrow as pa
 import pytest
 import trimesh
 from trimesh.ray.ray_triangle import RayMeshIntersector as PlainIntersector
 
+from graspforge.schemas import FRAMES
 from graspforge.stages import BadInput
-from graspforge.stages.frame import Frame
+from graspforge.stages.frame import Frame, frame_from_record, frame_record, layout_from_list
 from graspforge.stages.render import (
     RenderParams,
+    add_depth_holes,
     add_sensor_noise,
     backproject,
     camera_pose,
@@ -384,3 +387,191 @@ def test_choose_objects_draws_a_count_in_range_without_repeats():
         assert 3 <= len(got) <= 6 and len(set(got)) == len(got) and set(got) <= set(ids)
         counts.add(len(got))
     assert counts == {3, 4, 5, 6}
+
+
+# --------------------------------------------------------------------------- harder scenes
+
+
+def _base_points(f: Frame) -> np.ndarray:
+    """Base-frame points of a frame's depth (H, W, 3), back-projected here with K."""
+    r = _rays_cam(f.K, f.depth.shape[1], f.depth.shape[0])
+    pc = r * f.depth.astype(np.float64)[..., None]
+    return pc @ f.cam_to_base[:3, :3].T + f.cam_to_base[:3, 3]
+
+
+def test_new_params_at_their_defaults_leave_the_default_render_unchanged():
+    meshes = _primitives()
+    old = render_scene(meshes, scene_id="x", params=_params(), rng=np.random.default_rng(3))
+    # the new fields spelled out at their defaults, and inert ones (no distractor, no holes) moved
+    for kw in (dict(distractor=None, distractor_size_m=None, distractor_height_m=None,
+                    distractor_gap_m=0.02, hole_fraction=0.0, hole_blob_px=6.0),
+               dict(distractor_gap_m=0.5, distractor_height_m=0.2, hole_blob_px=30.0)):
+        new = render_scene(meshes, scene_id="x", params=_params(**kw), rng=np.random.default_rng(3))
+        assert np.array_equal(old.depth, new.depth, equal_nan=True)
+        assert np.array_equal(old.masks, new.masks) and np.array_equal(old.color, new.color)
+        assert all(np.array_equal(a.pose, b.pose) for a, b in zip(old.objects, new.objects))
+        assert new.layout.distractor is None
+    # recorded from the renderer before these parameters existed (same meshes, params, seed):
+    # the placement, ray cast, sensor-noise and colour-noise draws are unchanged
+    assert np.bincount(old.masks.ravel()).tolist() == [18667, 138, 209, 88, 98]
+    assert int(np.isnan(old.depth).sum()) == 1364
+    assert float(np.nansum(old.depth.astype(np.float64))) == pytest.approx(13261.291884422302,
+                                                                          rel=1e-12)
+    assert int(old.color.astype(np.int64).sum()) == 5706557
+    np.testing.assert_allclose([o.pose[:3, 3] for o in old.objects],
+                               [[0.4041, 0.104289, 0.025], [0.340697, -0.114176, 0.029577],
+                                [0.671995, -0.06611, 0.024337], [0.666165, -0.122889, 0.01]],
+                               atol=1e-6)
+
+
+def _distractor_pixels(f: Frame) -> np.ndarray:
+    """Pixels whose back-projected point stands inside the layout's distractor footprint above
+    the table (nothing else stands there: it is outside the bin)."""
+    code, x, y, sx, sy, hgt = f.layout.distractor
+    P = _base_points(f)
+    dx, dy = P[..., 0] - x, P[..., 1] - y
+    with np.errstate(invalid="ignore"):
+        inside = (np.hypot(dx, dy) <= 0.5 * sx + 1e-3 if code == 1
+                  else (np.abs(dx) <= 0.5 * sx + 1e-3) & (np.abs(dy) <= 0.5 * sy + 1e-3))
+        return inside & (P[..., 2] > f.layout.table_z + 1e-4)
+
+
+@pytest.mark.parametrize("kind", ["turntable", "robot_base"])
+def test_distractor_stands_beside_the_bin_at_the_right_image_edge_with_mask_0(kind):
+    meshes = _primitives()
+    p = RenderParams(distractor=kind, **CLEAN)  # the default camera, 640 x 480
+    f = render_scene(meshes, scene_id="d", params=p, rng=np.random.default_rng(3))
+    plain = render_scene(meshes, scene_id="d", params=RenderParams(**CLEAN),
+                         rng=np.random.default_rng(3))
+    code, x, y, sx, sy, hgt = f.layout.distractor
+    size, height = {"turntable": (0.24, 0.08), "robot_base": (0.15, 0.35)}[kind]
+    assert (code, sx, sy, hgt) == ({"turntable": 1.0, "robot_base": 2.0}[kind], size, size, height)
+    assert f.layout.distractor_kind == kind
+    # beside the bin: clear of the +x wall's outer face by the gap
+    wall_out = p.bin_center[0] + p.bin_inner[0] / 2 + p.bin_wall
+    assert x - sx / 2 >= wall_out + p.distractor_gap_m - 1e-12
+    # straddling the right border at the height of its top (tilt 0: image x = base x), unless
+    # that would put it into the bin
+    border = p.bin_center[0] + (p.camera_height_m - height) * (p.width - 0.5 - p.K[0, 2]) / p.fx
+    assert x == pytest.approx(max(border, wall_out + p.distractor_gap_m + sx / 2), abs=1e-12)
+    assert y == pytest.approx(p.bin_center[1], abs=1e-12)
+    # not an object: same objects and poses as without it, mask 0 on its pixels
+    assert [o.object_id for o in f.objects] == [o.object_id for o in plain.objects]
+    assert all(np.array_equal(a.pose, b.pose) for a, b in zip(f.objects, plain.objects))
+    px = _distractor_pixels(f)
+    share = px.mean()
+    assert 0.03 < share < 0.15
+    assert (f.masks[px] == 0).all()
+    assert np.array_equal(f.masks, plain.masks)  # it hides nothing of the objects either
+    cols = np.flatnonzero(px.any(axis=0))
+    assert cols.max() == p.width - 1 and cols.min() > p.width / 2  # at the right image edge
+    rgb = f.color[px].astype(int)
+    assert np.abs(rgb - rgb.mean(axis=1, keepdims=True)).max() <= 1  # grey
+    z = _base_points(f)[..., 2][px] - p.table_z
+    assert z.max() <= height + 1e-6
+    if kind == "turntable":
+        # its top is a plane parallel to the table at the configured height, half in view
+        top = np.abs(z - height) < 1e-6
+        assert top.mean() > 0.7
+        r_px = (sx / 2) * p.fx / (p.camera_height_m - height)
+        assert top.sum() == pytest.approx(0.5 * math.pi * r_px ** 2, rel=0.05)
+    else:
+        # a column rising out of view: its inner face rises from behind the +x wall (which
+        # hides its foot) to far above the bin
+        assert z.min() < p.bin_height and z.max() > 0.3
+    # the ``frames`` row keeps it (13 numbers in a variable-length layout column)
+    row, arrays = frame_record(f, source="s", kind="rendered")
+    assert len(row["layout"]) == 13
+    pa_type = FRAMES.schema.field("layout").type
+    col = pa.array([row["layout"], row["layout"][:7], None], type=pa_type)
+    assert col[0].as_py() == row["layout"] and col[2].as_py() is None
+    assert layout_from_list(col[1].as_py()).distractor is None
+    back = frame_from_record(row, arrays).layout
+    assert back.distractor == f.layout.distractor and back.distractor_kind == kind
+
+
+def test_distractor_params_are_checked():
+    with pytest.raises(ValueError, match="distractor"):
+        RenderParams(distractor="chair")
+    with pytest.raises(ValueError, match="round"):
+        RenderParams(distractor="turntable", distractor_size_m=(0.2, 0.3))
+    with pytest.raises(ValueError, match="height"):
+        RenderParams(distractor="robot_base", distractor_height_m=0.8)
+    p = RenderParams(distractor="turntable", distractor_size_m=0.2, distractor_height_m=0.06)
+    assert p.distractor_size_m == (0.2, 0.2) and p.distractor_height_m == 0.06
+    for bad in (1.0, -0.1):
+        with pytest.raises(ValueError, match="hole_fraction"):
+            RenderParams(hole_fraction=bad)
+    with pytest.raises(ValueError, match="bin_height"):
+        RenderParams(bin_height=-0.01)
+
+
+@pytest.mark.parametrize("tilt", [0.0, 30.0, 45.0])
+def test_tabletop_scene_has_no_bin_and_keeps_the_objects_in_view(tilt):
+    meshes = _primitives()
+    bin_ = render_scene(meshes, scene_id="t", params=RenderParams(camera_tilt_deg=tilt, **CLEAN),
+                        rng=np.random.default_rng(5))
+    p = RenderParams(camera_tilt_deg=tilt, bin_height=0.0, **CLEAN)
+    f = render_scene(meshes, scene_id="t", params=p, rng=np.random.default_rng(5))
+    assert f.layout.bin_height == 0.0
+    # the same placement without walls
+    assert [o.object_id for o in f.objects] == [o.object_id for o in bin_.objects]
+    assert all(np.array_equal(a.pose, b.pose) for a, b in zip(f.objects, bin_.objects))
+    height = {}
+    for name, fr in (("bin", bin_), ("table", f)):
+        z = _base_points(fr)[..., 2] - p.table_z
+        bg = (fr.masks == 0) & np.isfinite(fr.depth)
+        height[name] = z[bg]
+    assert (height["bin"] > 0.01).sum() > 1000  # the walls, seen in the bin scene
+    np.testing.assert_allclose(height["table"], 0.0, atol=1e-6)  # only table: no bin pixels
+    # oblique views of the table still show every object whole: all its vertices project into
+    # the image, and it has pixels
+    R, c = f.cam_to_base[:3, :3], f.cam_to_base[:3, 3]
+    for k, o in enumerate(f.objects, start=1):
+        v = meshes[o.object_id].vertices @ o.pose[:3, :3].T + o.pose[:3, 3]
+        uvw = ((v - c) @ R) @ f.K.T
+        uv = uvw[:, :2] / uvw[:, 2:]
+        assert (uv >= 0).all() and (uv[:, 0] <= p.width - 1).all() and (uv[:, 1] <= p.height - 1).all()
+        assert (f.masks == k).sum() > 100
+
+
+def test_hole_fraction_removes_that_share_of_the_valid_pixels_in_blobs():
+    meshes = _primitives()
+    f0 = render_scene(meshes, scene_id="h", params=RenderParams(), rng=np.random.default_rng(3))
+    f3 = render_scene(meshes, scene_id="h", params=RenderParams(hole_fraction=0.3),
+                      rng=np.random.default_rng(3))
+    inv0, inv3 = np.isnan(f0.depth), np.isnan(f3.depth)
+    added = inv3.mean() - inv0.mean()
+    assert abs(added - 0.3) <= 0.03
+    assert abs(inv3.mean() - 0.3) <= 0.03  # ~30 % of the image invalid
+    # exactly that share of the valid pixels, on top of the existing holes, nothing else moved
+    assert (inv3[inv0]).all()
+    assert (inv3 & ~inv0).sum() == round(0.3 * (~inv0).sum())
+    keep = ~inv3
+    assert np.array_equal(f0.depth[keep], f3.depth[keep])
+    assert np.array_equal(f0.color, f3.color) and np.array_equal(f0.masks, f3.masks)
+    # blobs, not salt: a new hole's right neighbour is a new hole far more often than 30 %
+
+    def same_right(h):
+        return (h[:, :-1] & h[:, 1:]).sum() / h[:, :-1].sum()
+
+    new = inv3 & ~inv0
+    small = render_scene(meshes, scene_id="h", params=RenderParams(hole_fraction=0.3,
+                                                                  hole_blob_px=2.0),
+                         rng=np.random.default_rng(3))
+    new_small = np.isnan(small.depth) & ~inv0
+    assert same_right(new_small) > 0.6
+    assert same_right(new) > same_right(new_small) > 0.6
+
+
+def test_add_depth_holes_draws_nothing_at_zero_and_counts_exactly():
+    z = np.full((60, 80), 0.7, np.float32)
+    z[:, :10] = np.nan
+    rng = np.random.default_rng(1)
+    out = add_depth_holes(z, params=RenderParams(), rng=rng)
+    assert np.array_equal(out, z, equal_nan=True) and out is not z
+    assert rng.random() == np.random.default_rng(1).random()  # nothing drawn
+    out = add_depth_holes(z, params=RenderParams(hole_fraction=0.25), rng=np.random.default_rng(2))
+    assert out.dtype == np.float32
+    assert np.isnan(out[:, :10]).all()
+    assert np.isnan(out[:, 10:]).sum() == round(0.25 * 60 * 70)

@@ -1,0 +1,126 @@
+"""Why a frame has few candidates: one ``frame_diagnostics`` row per frame, never a silent zero.
+
+For every frame the row holds the candidates found and the shares behind them (valid depth,
+support-plane inliers, workspace, foreground, object hypotheses, lines passing the tests). A
+frame with fewer than ``min_candidates`` candidates is *flagged* and gets the first reason that
+applies, in this order (each says what to do):
+
+1. ``too little valid depth``: less than ``min_valid_share`` of the pixels has depth;
+2. ``no support surface``: no plane holds enough of the valid depth and the frame has no masks;
+3. ``no foreground inside the workspace``: nothing rises ``min_height_m`` above the support
+   inside the workspace (or every segment there was dropped as structure or noise);
+4. ``every line failed the antipodal test``: object hypotheses exist, but no closing line
+   across them has both jaw contacts inside the friction cone;
+5. ``too few grasp positions``: lines pass, but fewer than ``min_candidates`` survive the
+   other tests, the workspace height range and non-maximum suppression.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+
+from graspforge.schemas import FRAME_DIAGNOSTICS
+
+from .candidates import CandidateParams, evaluate_lines, prepare
+from .frame import Frame
+
+__all__ = ["DiagnosticsParams", "diagnose_frame"]
+
+
+@dataclass(frozen=True)
+class DiagnosticsParams:
+    """Parameters of :func:`diagnose_frame`.
+
+    Attributes
+    ----------
+    min_candidates : int
+        A frame with fewer candidates is flagged.
+    min_valid_share : float
+        Below this share of valid-depth pixels the reason is "too little valid depth".
+    """
+
+    min_candidates: int = 10
+    min_valid_share: float = 0.2
+
+    def __post_init__(self) -> None:
+        v = self.min_candidates
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+            raise ValueError(f"min_candidates must be a non-negative integer, got {v!r}")
+        w = self.min_valid_share
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not 0 <= w <= 1:
+            raise ValueError(f"min_valid_share must lie in [0, 1], got {w!r}")
+        object.__setattr__(self, "min_valid_share", float(w))
+
+
+def diagnose_frame(frame: Frame, candidates: pa.Table, *, params: DiagnosticsParams,
+                   candidate_params: CandidateParams, source: str, kind: str) -> pa.Table:
+    """The ``frame_diagnostics`` row of one frame.
+
+    Parameters
+    ----------
+    frame : Frame
+        With its support surface and workspace (as stored by the ``frames`` stage).
+    candidates : pyarrow.Table
+        The frame's candidates (CANDIDATES schema).
+    params : DiagnosticsParams
+    candidate_params : CandidateParams
+        The params the candidates were generated with.
+    source, kind : str
+        The frame's catalog source and kind (``real`` / ``rendered``).
+
+    Returns
+    -------
+    pyarrow.Table
+        One row, FRAME_DIAGNOSTICS schema.
+    """
+    p = candidate_params
+    n = int(candidates.num_rows)
+    depth = np.asarray(frame.depth)
+    valid_share = float(np.isfinite(depth).mean())
+    prep = prepare(frame, p)
+    ws = prep.workspace
+    ws_share = float(ws.mean())
+    fg_share = float(prep.foreground.sum() / ws.sum()) if ws.any() else 0.0
+    sup_share = None
+    if frame.support_inliers is not None:
+        nv = int(np.isfinite(depth).sum())
+        sup_share = float((frame.support_inliers & np.isfinite(depth)).sum() / max(nv, 1))
+    flagged = n < params.min_candidates
+    lines = passing = antipodal = 0
+    reason = None
+    if prep.n_instances:
+        e = evaluate_lines(frame, p, prep)
+        ok = e["fit"] & e["antipodal"] & e["gap"] & e["fingers"] & e["palm"]
+        lines, passing, antipodal = int(ok.size), int(ok.sum()), int(e["antipodal"].sum())
+    if flagged:
+        reason = _reason(frame, prep, params, p, valid_share, ws_share, n, lines, passing,
+                         antipodal)
+    row = {"frame_id": frame.frame_id, "source": source, "kind": kind, "candidates": n,
+           "min_candidates": int(params.min_candidates), "support_inlier_share": sup_share,
+           "foreground_share": fg_share, "valid_depth_share": valid_share,
+           "workspace_share": ws_share, "instances": int(prep.n_instances),
+           "passing_lines": passing, "antipodal_lines": antipodal, "lines": lines,
+           "flagged": bool(flagged), "reason": reason}
+    return pa.Table.from_pylist([row], schema=FRAME_DIAGNOSTICS.schema)
+
+
+def _reason(frame, prep, params, p, valid_share, ws_share, n, lines, passing, antipodal) -> str:
+    if valid_share < params.min_valid_share:
+        return (f"too little valid depth: {valid_share:.0%} of the pixels (needs "
+                f"{params.min_valid_share:.0%}); check the depth convention and the sensor range")
+    if prep.source == "depth" and frame.support_plane is None and frame.layout is None:
+        return ("no support surface: no plane facing the camera holds enough of the valid depth; "
+                "declare the frame's workspace (mask, polygon or box) or give object masks")
+    if prep.n_instances == 0:
+        dropped = ", ".join(f"{v} {k}" for k, v in prep.dropped.items() if v)
+        return (f"no foreground inside the workspace: nothing rises {p.min_height_m * 1e3:.0f} mm "
+                f"above the support surface in the workspace ({ws_share:.0%} of the image)"
+                + (f"; segments dropped: {dropped}" if dropped else ""))
+    if antipodal == 0:
+        return (f"every line failed the antipodal test: {lines} lines across "
+                f"{prep.n_instances} object hypotheses, no pair of jaw contacts inside the "
+                "friction cone")
+    return (f"too few grasp positions: {n} candidates, {passing} of {lines} lines pass every "
+            f"test ({antipodal} antipodal)")
