@@ -1,0 +1,112 @@
+"""Real frames before and after the support surface (issue 11): candidates per frame, the share
+on the objects, and the time of pose + support + candidates, in one process (prints figures; no
+assertions).
+
+    python bench/bench_real_frames.py [--repeats 3]
+
+"before" reproduces the previous rule in-process: the dominant plane as the table
+(``estimate_table_frame``), foreground above it, the metric workspace box of
+``CandidateParams`` in that estimated base frame, no segmentation (timed with the plane fit,
+which the loader does). "after" is the pipeline's
+rule: ``frame_with_support`` (support surface, base frame, automatic workspace) then
+``generate_candidates``. On objects: the GraspNet frame's workspace mask and, for the RealSense
+frames, the projected ``smoothed_object_pc``. Times are medians over repeats, one process; the
+ratio after / before is the figure to quote.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+from scipy import ndimage
+
+from graspforge.stages.candidates import CandidateParams, generate_candidates
+from graspforge.stages.captures import (CaptureSpec, estimate_table_frame, load_frame,
+                                        parse_camera_json)
+from graspforge.stages.support import SupportParams, frame_with_support
+
+CAPS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "captures"
+
+
+def _frames():
+    out = []
+    gn = CAPS / "graspnet_example"
+    K, units = parse_camera_json(json.loads((gn / "CAMERA.json").read_text()))
+    spec = CaptureSpec(format="png", depth_units_per_meter=units, invalid="zero", K=tuple(K.ravel()))
+    files = {"color": (gn / "color.png").read_bytes(), "depth": (gn / "depth.png").read_bytes()}
+    mask = np.asarray(Image.open(gn / "workspace_mask.png")) > 0
+    out.append(("graspnet", files, spec, mask))
+    for p in sorted((CAPS / "realsense_tabletop" / "npz").glob("*.npz")):
+        with np.load(p) as z:
+            pc, Kr, shape = z["smoothed_object_pc"], z["K"], z["depth"].shape
+        u = np.rint(Kr[0, 0] * pc[:, 0] / pc[:, 2] + Kr[0, 2]).astype(int)
+        v = np.rint(Kr[1, 1] * pc[:, 1] / pc[:, 2] + Kr[1, 2]).astype(int)
+        ok = (u >= 0) & (u < shape[1]) & (v >= 0) & (v < shape[0])
+        m = np.zeros(shape, bool)
+        m[v[ok], u[ok]] = True
+        out.append((f"realsense/{p.stem}", {"npz": p.read_bytes()},
+                    CaptureSpec(format="npz", depth_units_per_meter=1.0),
+                    ndimage.binary_closing(m, iterations=2)))
+    for name, folder, c, d in [("tum", "tum_fr1", "TUM_color.png", "TUM_depth.png")] + [
+            (f"icl/{i}", "icl_nuim", f"color/{i:05d}.jpg", f"depth/{i:05d}.png") for i in range(5)]:
+        f = CAPS / folder
+        K, units = parse_camera_json(json.loads((f / "CAMERA.json").read_text()))
+        spec = CaptureSpec(format="png", depth_units_per_meter=units, invalid="zero", K=tuple(K.ravel()))
+        out.append((name, {"color": (f / c).read_bytes(), "depth": (f / d).read_bytes()}, spec, None))
+    return out
+
+
+def _before(frame, p):
+    """The previous rule exactly: the foreground (above the dominant plane) as one mask label,
+    raw depth, no workspace but the metric box, rank order (the masked path of today's code is
+    the previous algorithm)."""
+    from graspforge.stages.render import backproject
+
+    T = estimate_table_frame(frame.depth, frame.K, np.random.default_rng(0))
+    frame.cam_to_base = T
+    zb = backproject(frame.depth, frame.K) @ T[2, :3] + T[2, 3]
+    with np.errstate(invalid="ignore"):
+        frame.masks = (np.isfinite(frame.depth) & (zb > CandidateParams().min_height_m)).astype(np.int16)
+    frame.info["pose_source"] = "declared"  # the metric box applied, as it did
+    return generate_candidates(frame, params=CandidateParams(**p), rng=np.random.default_rng(0))
+
+
+def _after(frame, p):
+    frame.cam_to_base = estimate_table_frame(frame.depth, frame.K, np.random.default_rng(0))
+    frame_with_support(frame, SupportParams(), np.random.default_rng(0), kind="real")
+    return generate_candidates(frame, params=CandidateParams(**p), rng=np.random.default_rng(0))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    frames = _frames()
+    p: dict = {}
+    print(f"{'frame':<24}{'before n':>9}{'on obj':>8}{'ms':>8}   {'after n':>8}{'on obj':>8}{'ms':>8}{'ratio':>7}")
+    ratios = []
+    for name, files, spec, truth in frames:
+        res = {}
+        for label, fn in (("before", _before), ("after", _after)):
+            ts = []
+            for _ in range(args.repeats):
+                fr = load_frame(files, frame_id=name, spec=spec, rng=np.random.default_rng(0))
+                t = time.perf_counter()
+                tab = fn(fr, p)
+                ts.append(time.perf_counter() - t)
+            u, v = (np.rint(tab.column(c).to_numpy()).astype(int) for c in ("u", "v"))
+            on = f"{truth[v, u].mean():.0%}" if truth is not None and len(u) else "-"
+            res[label] = (tab.num_rows, on, float(np.median(ts)))
+        b, a = res["before"], res["after"]
+        ratios.append(a[2] / b[2])
+        print(f"{name:<24}{b[0]:>9}{b[1]:>8}{b[2] * 1e3:>8.0f}   {a[0]:>8}{a[1]:>8}{a[2] * 1e3:>8.0f}"
+              f"{a[2] / b[2]:>7.2f}")
+    print(f"median time ratio after/before: {np.median(ratios):.2f} over {len(ratios)} frames")
+
+
+if __name__ == "__main__":
+    main()
