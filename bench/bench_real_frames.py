@@ -25,8 +25,7 @@ from PIL import Image
 from scipy import ndimage
 
 from graspforge.stages.candidates import CandidateParams, generate_candidates
-from graspforge.stages.captures import (CaptureSpec, estimate_table_frame, load_frame,
-                                        parse_camera_json)
+from graspforge.stages.captures import CaptureSpec, load_frame, parse_camera_json
 from graspforge.stages.support import SupportParams, frame_with_support
 
 CAPS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "captures"
@@ -60,52 +59,59 @@ def _frames():
     return out
 
 
-def _before(frame, p):
-    """The previous rule exactly: the foreground (above the dominant plane) as one mask label,
-    raw depth, no workspace but the metric box, rank order (the masked path of today's code is
-    the previous algorithm)."""
+def _before(files, spec, name):
+    """The previous rule exactly: load (the loader fits the dominant plane as the table), the
+    foreground above it as one mask label, raw depth, no workspace but the metric box, rank
+    order (the masked path of today's code is the previous algorithm)."""
     from graspforge.stages.render import backproject
 
-    T = estimate_table_frame(frame.depth, frame.K, np.random.default_rng(0))
-    frame.cam_to_base = T
+    t0 = time.perf_counter()
+    frame = load_frame(files, frame_id=name, spec=spec, rng=np.random.default_rng(0))
+    t1 = time.perf_counter()
+    T = frame.cam_to_base
     zb = backproject(frame.depth, frame.K) @ T[2, :3] + T[2, 3]
     with np.errstate(invalid="ignore"):
         frame.masks = (np.isfinite(frame.depth) & (zb > CandidateParams().min_height_m)).astype(np.int16)
     frame.info["pose_source"] = "declared"  # the metric box applied, as it did
-    return generate_candidates(frame, params=CandidateParams(**p), rng=np.random.default_rng(0))
+    tab = generate_candidates(frame, params=CandidateParams(), rng=np.random.default_rng(0))
+    return tab, t1 - t0, time.perf_counter() - t1
 
 
-def _after(frame, p):
-    frame.cam_to_base = estimate_table_frame(frame.depth, frame.K, np.random.default_rng(0))
+def _after(files, spec, name):
+    """The pipeline: load without a pose, the support surface (pose, workspace), candidates."""
+    t0 = time.perf_counter()
+    frame = load_frame(files, frame_id=name, spec=spec, rng=np.random.default_rng(0),
+                       estimate_pose=False)
     frame_with_support(frame, SupportParams(), np.random.default_rng(0), kind="real")
-    return generate_candidates(frame, params=CandidateParams(**p), rng=np.random.default_rng(0))
+    t1 = time.perf_counter()
+    tab = generate_candidates(frame, params=CandidateParams(), rng=np.random.default_rng(0))
+    return tab, t1 - t0, time.perf_counter() - t1
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
-    frames = _frames()
-    p: dict = {}
-    print(f"{'frame':<24}{'before n':>9}{'on obj':>8}{'ms':>8}   {'after n':>8}{'on obj':>8}{'ms':>8}{'ratio':>7}")
-    ratios = []
-    for name, files, spec, truth in frames:
+    print(f"{'':<22}{'before: load + dominant plane':>34}   {'after: load + support surface':>34}")
+    print(f"{'frame':<22}{'n':>5}{'on obj':>8}{'frame ms':>10}{'cand ms':>9}   "
+          f"{'n':>5}{'on obj':>8}{'frame ms':>10}{'cand ms':>9}{'frame x':>9}{'total x':>9}")
+    fr_r, tot_r = [], []
+    for name, files, spec, truth in _frames():
         res = {}
         for label, fn in (("before", _before), ("after", _after)):
-            ts = []
-            for _ in range(args.repeats):
-                fr = load_frame(files, frame_id=name, spec=spec, rng=np.random.default_rng(0))
-                t = time.perf_counter()
-                tab = fn(fr, p)
-                ts.append(time.perf_counter() - t)
+            runs = [fn(files, spec, name) for _ in range(args.repeats)]
+            tab = runs[0][0]
             u, v = (np.rint(tab.column(c).to_numpy()).astype(int) for c in ("u", "v"))
             on = f"{truth[v, u].mean():.0%}" if truth is not None and len(u) else "-"
-            res[label] = (tab.num_rows, on, float(np.median(ts)))
+            res[label] = (tab.num_rows, on, float(np.median([r[1] for r in runs])),
+                          float(np.median([r[2] for r in runs])))
         b, a = res["before"], res["after"]
-        ratios.append(a[2] / b[2])
-        print(f"{name:<24}{b[0]:>9}{b[1]:>8}{b[2] * 1e3:>8.0f}   {a[0]:>8}{a[1]:>8}{a[2] * 1e3:>8.0f}"
-              f"{a[2] / b[2]:>7.2f}")
-    print(f"median time ratio after/before: {np.median(ratios):.2f} over {len(ratios)} frames")
+        fr_r.append(a[2] / b[2])
+        tot_r.append((a[2] + a[3]) / (b[2] + b[3]))
+        print(f"{name:<22}{b[0]:>5}{b[1]:>8}{b[2] * 1e3:>10.0f}{b[3] * 1e3:>9.0f}   "
+              f"{a[0]:>5}{a[1]:>8}{a[2] * 1e3:>10.0f}{a[3] * 1e3:>9.0f}{fr_r[-1]:>9.2f}{tot_r[-1]:>9.2f}")
+    print(f"median ratio after/before over {len(fr_r)} frames: frames stage (load + pose/support) "
+          f"{np.median(fr_r):.2f}, frames + candidates {np.median(tot_r):.2f}")
 
 
 if __name__ == "__main__":

@@ -259,7 +259,7 @@ def _frames(ctx: UnitContext) -> UnitOutput:
 
         spec = CaptureSpec(**dict(e.capture))
         files = {role: _read(path, rel) for role, path, rel in zip(e.roles, e.paths, e.rel_paths)}
-        frame = load_frame(files, frame_id=e.entry_id, spec=spec, rng=ctx.rng)
+        frame = load_frame(files, frame_id=e.entry_id, spec=spec, rng=ctx.rng, estimate_pose=False)
     frame = _with_support(frame, ctx)
     row, arrays = frame_record(frame, source=e.source, kind=e.kind)
     return UnitOutput(table=pa.Table.from_pylist([row], schema=schemas.FRAMES.schema), arrays=arrays)

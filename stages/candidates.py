@@ -576,16 +576,45 @@ def _extents(ll: np.ndarray, P: np.ndarray, n: int) -> tuple[np.ndarray, np.ndar
     return np.sqrt(12.0 * (0.5 * (sxx + syy) + r)), np.sqrt(12.0 * np.maximum(0.5 * (sxx + syy) - r, 0.0))
 
 
-def _through_holes(fg: np.ndarray, hole: np.ndarray, r: float) -> np.ndarray:
-    """The foreground closed by a disc of radius ``r`` px across invalid depth only (a wall
-    broken by sensor holes is one structure again; table pixels still separate objects)."""
+def _through_holes(fg: np.ndarray, hole: np.ndarray, r: float) -> tuple[np.ndarray, int]:
+    """Components of the foreground closed by a disc of radius ``r`` px across invalid depth
+    only (a wall broken by sensor holes is one structure again; table pixels still separate
+    objects), on a grid of cells about ``r / 8`` px wide (a coarse test: structure or not).
+
+    Returns
+    -------
+    labels : int32 (H, W)
+        Each pixel's closed component (0: none), constant over a cell.
+    n : int
+    """
     from scipy import ndimage
 
-    if r < 1 or not hole.any():
-        return fg
-    dil = ndimage.distance_transform_edt(~fg) <= r
-    closed = ndimage.distance_transform_edt(dil) > r
-    return fg | (closed & hole)
+    h, w = fg.shape
+    c = max(1, int(r // 8))
+    hc, wc = -(-h // c), -(-w // c)
+
+    def cells(a, how):
+        pad = np.zeros((hc * c, wc * c), dtype=bool)
+        pad[:h, :w] = a
+        b = pad.reshape(hc, c, wc, c)
+        return b.any(axis=(1, 3)) if how == "any" else b.all(axis=(1, 3))
+
+    f, holes = cells(fg, "any"), cells(hole | fg, "all") & ~cells(fg, "all")
+    rc = r / c
+    if rc >= 1 and hole.any() and f.any():
+        dil = ndimage.distance_transform_edt(~f) <= rc
+        closed = ndimage.distance_transform_edt(np.pad(dil, 1))[1:-1, 1:-1] > rc
+        f = f | (closed & (holes | f))
+    lab, n = ndimage.label(f)
+    return np.repeat(np.repeat(lab, c, axis=0), c, axis=1)[:h, :w], int(n)
+
+
+def _bbox(mask: np.ndarray, pad: int) -> tuple[slice, slice]:
+    """The slices of ``mask``'s bounding box grown by ``pad`` (clipped to the image)."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    h, w = mask.shape
+    return (slice(max(0, rows[0] - pad), min(h, rows[-1] + pad + 1)),
+            slice(max(0, cols[0] - pad), min(w, cols[-1] + pad + 1)))
 
 
 def _segments(frame: Frame, depth: np.ndarray, fg: np.ndarray, p: "CandidateParams",
@@ -614,9 +643,12 @@ def _segments(frame: Frame, depth: np.ndarray, fg: np.ndarray, p: "CandidatePara
     dropped = {"small": 0, "long": 0, "border": 0}
     if n == 0:
         return np.zeros(fg.shape, np.int32), 0, dropped
-    if edge.any():
-        _, (iv, iu) = ndimage.distance_transform_edt(lab == 0, return_indices=True)
-        lab = np.where(fg, lab[iv, iu], 0)
+    if (fg & (lab == 0)).any():  # jump and eroded pixels join the nearest core (fg's box)
+        box = _bbox(fg, 1)
+        sub = lab[box]
+        _, (iv, iu) = ndimage.distance_transform_edt(sub == 0, return_indices=True)
+        lab = np.zeros_like(lab)
+        lab[box] = np.where(fg[box], sub[iv, iu], 0)
     K = np.asarray(frame.K, dtype=np.float64)
     T = np.asarray(frame.cam_to_base, dtype=np.float64)
     vv, uu = np.nonzero(lab)
@@ -633,7 +665,7 @@ def _segments(frame: Frame, depth: np.ndarray, fg: np.ndarray, p: "CandidatePara
         # workspace belong to a wall that runs outside it)
         allfg = fg if above is None else (above | fg)
         r = p.structure_gap_m * float(K[0, 0]) / max(float(np.median(zz)), 1e-6)
-        clab, cn = ndimage.label(_through_holes(allfg, hole, r))
+        clab, cn = _through_holes(allfg, hole, r)
         if cn:
             av, au = np.nonzero(allfg)
             Pa = backproject(K, au, av, depth[av, au]) @ T[:3, :3].T + T[:3, 3]

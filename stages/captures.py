@@ -351,8 +351,11 @@ def _info(spec: CaptureSpec, resampled: str | None) -> dict:
     return info
 
 
-def _pose(spec: CaptureSpec, depth: np.ndarray, K: np.ndarray, rng) -> np.ndarray:
+def _pose(spec: CaptureSpec, depth: np.ndarray, K: np.ndarray, rng, estimate: bool = True
+          ) -> np.ndarray:
     if spec.cam_to_base is None:
+        if not estimate:  # the caller finds the support surface (frame_with_support) itself
+            return np.eye(4)
         return estimate_table_frame(depth, K, np.random.default_rng(0) if rng is None else rng)
     try:
         T = np.asarray(spec.cam_to_base, dtype=np.float64).reshape(4, 4)
@@ -367,7 +370,7 @@ def _pose(spec: CaptureSpec, depth: np.ndarray, K: np.ndarray, rng) -> np.ndarra
 
 
 def load_npz_frame(data: bytes, *, frame_id: str, spec: CaptureSpec,
-                   rng: np.random.Generator | None = None):
+                   rng: np.random.Generator | None = None, estimate_pose: bool = True):
     """One frame from an ``.npz`` file's bytes.
 
     Parameters
@@ -380,6 +383,10 @@ def load_npz_frame(data: bytes, *, frame_id: str, spec: CaptureSpec,
     rng : numpy.random.Generator or None
         For :func:`estimate_table_frame` when ``spec.cam_to_base`` is None (None → a fixed
         seed-0 generator, so the result is still deterministic).
+    estimate_pose : bool
+        False: leave an undeclared pose as the identity (``info["pose_source"] = "support"``)
+        for :func:`graspforge.stages.support.frame_with_support` to set from the support
+        surface (what the pipeline does: one plane search per frame, not two).
 
     Returns
     -------
@@ -431,7 +438,7 @@ def load_npz_frame(data: bytes, *, frame_id: str, spec: CaptureSpec,
     else:
         raise BadInput("no intrinsics: the npz has no 'K' and the spec gives none")
     return Frame(frame_id=frame_id, color=color, depth=depth, K=K,
-                 cam_to_base=_pose(spec, depth, K, rng), info=_info(spec, resampled))
+                 cam_to_base=_pose(spec, depth, K, rng, estimate_pose), info=_info(spec, resampled))
 
 
 def _open_image(data: bytes, what: str):
@@ -449,7 +456,7 @@ def _open_image(data: bytes, what: str):
 
 
 def load_png_frame(color: bytes, depth: bytes, *, frame_id: str, spec: CaptureSpec,
-                   rng: np.random.Generator | None = None):
+                   rng: np.random.Generator | None = None, estimate_pose: bool = True):
     """One frame from a colour image and a 16-bit PNG depth image.
 
     Parameters
@@ -502,7 +509,7 @@ def load_png_frame(color: bytes, depth: bytes, *, frame_id: str, spec: CaptureSp
     z = _metric_depth(raw, spec_eff, units)
     c, resampled = _color_array(rgb, z.shape)
     K = intrinsics(spec.K, z.shape)
-    return Frame(frame_id=frame_id, color=c, depth=z, K=K, cam_to_base=_pose(spec, z, K, rng),
+    return Frame(frame_id=frame_id, color=c, depth=z, K=K, cam_to_base=_pose(spec, z, K, rng, estimate_pose),
                  info=_info(spec, resampled))
 
 
@@ -518,7 +525,7 @@ def _decode_color(data: bytes) -> np.ndarray:
 
 
 def load_npy_frame(color: bytes, depth: bytes, *, frame_id: str, spec: CaptureSpec,
-                   rng: np.random.Generator | None = None):
+                   rng: np.random.Generator | None = None, estimate_pose: bool = True):
     """One frame from a colour image and a ``.npy`` depth array (the bin-picking convention).
 
     Parameters
@@ -575,7 +582,7 @@ def load_npy_frame(color: bytes, depth: bytes, *, frame_id: str, spec: CaptureSp
     z = _metric_depth(raw, spec, spec.depth_units_per_meter)
     c, resampled = _color_array(_decode_color(color), z.shape)
     K = intrinsics(spec.K, z.shape)
-    return Frame(frame_id=frame_id, color=c, depth=z, K=K, cam_to_base=_pose(spec, z, K, rng),
+    return Frame(frame_id=frame_id, color=c, depth=z, K=K, cam_to_base=_pose(spec, z, K, rng, estimate_pose),
                  info=_info(spec, resampled))
 
 
@@ -809,7 +816,7 @@ def _workspace(spec: CaptureSpec, frame: Frame, files: Mapping[str, bytes]) -> t
 
 
 def load_frame(files: Mapping[str, bytes], *, frame_id: str, spec: CaptureSpec,
-               rng: np.random.Generator | None = None) -> Frame:
+               rng: np.random.Generator | None = None, estimate_pose: bool = True) -> Frame:
     """One real frame from its files' bytes, by role: the single entry point of the runner.
 
     Parameters
@@ -853,11 +860,14 @@ def load_frame(files: Mapping[str, bytes], *, frame_id: str, spec: CaptureSpec,
     if spec.masks == "segmask" and "masks" not in files:
         raise BadInput("the spec declares masks but no 'masks' file was given")
     if spec.format == "npz":
-        frame = load_npz_frame(files["npz"], frame_id=frame_id, spec=spec, rng=rng)
+        frame = load_npz_frame(files["npz"], frame_id=frame_id, spec=spec, rng=rng,
+                               estimate_pose=estimate_pose)
     elif spec.format == "png":
-        frame = load_png_frame(files["color"], files["depth"], frame_id=frame_id, spec=spec, rng=rng)
+        frame = load_png_frame(files["color"], files["depth"], frame_id=frame_id, spec=spec, rng=rng,
+                               estimate_pose=estimate_pose)
     else:
-        frame = load_npy_frame(files["color"], files["depth"], frame_id=frame_id, spec=spec, rng=rng)
+        frame = load_npy_frame(files["color"], files["depth"], frame_id=frame_id, spec=spec, rng=rng,
+                               estimate_pose=estimate_pose)
     if kind is not None or "workspace_mask" in files:
         frame.workspace, frame.info["workspace_source"] = _workspace(spec, frame, files)
     if "masks" in files:
@@ -943,6 +953,10 @@ def fit_plane(points: np.ndarray, rng: np.random.Generator, *, iterations: int =
 def estimate_table_frame(depth: np.ndarray, K: np.ndarray, rng: np.random.Generator, **fit
                          ) -> np.ndarray:
     """Camera → base transform from the dominant plane of a depth image (no declared pose).
+
+    The pipeline uses the support surface instead
+    (:func:`graspforge.stages.support.frame_with_support`: not the largest plane, the one the
+    objects rest on); this is its fallback when no support surface is found.
 
     The valid pixels are back-projected (camera frame) and :func:`fit_plane` finds the dominant
     plane ``n·p + d = 0`` (``fit`` is passed on: ``iterations``, ``threshold_m``, …). The base

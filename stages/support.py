@@ -239,7 +239,6 @@ def support_region(support: Support, depth: np.ndarray, K: np.ndarray,
     """The pixels of the support surface's region, bool (H, W): the convex hull of its main
     inlier components on the coarse grid, eroded by ``workspace_margin_m`` (module docstring)."""
     from scipy import ndimage
-    from matplotlib.path import Path as _MplPath
     from scipy.spatial import ConvexHull, QhullError
 
     H, W = depth.shape
@@ -271,17 +270,33 @@ def support_region(support: Support, depth: np.ndarray, K: np.ndarray,
         hull = ConvexHull(corners)
     except QhullError:
         return np.zeros((H, W), dtype=bool)
-    path = _MplPath(corners[hull.vertices])
-    vv, uu = np.mgrid[0:H, 0:W]
-    region = path.contains_points(np.stack([uu.reshape(-1), vv.reshape(-1)], axis=1)).reshape(H, W)
     zin = depth[support.inliers]
     zref = float(np.median(zin)) if zin.size else 1.0
-    r = int(round(params.workspace_margin_m * float(K[0, 0]) / max(zref, 1e-6)))
-    if r > 0:
-        # erosion by a disc of radius r px: distance to the outside (image border counts as
-        # inside, so a table running off the image keeps its edge pixels)
-        dist = ndimage.distance_transform_edt(np.pad(region, 1, constant_values=True))[1:-1, 1:-1]
-        region &= dist > r
+    r = params.workspace_margin_m * float(K[0, 0]) / max(zref, 1e-6)
+    return _eroded_polygon(corners[hull.vertices], H, W, r)
+
+
+def _eroded_polygon(P: np.ndarray, H: int, W: int, r: float) -> np.ndarray:
+    """Pixels (centres) of a convex polygon eroded by a disc of radius ``r`` px, bool (H, W).
+
+    The erosion of a convex polygon is the intersection of its edges' half-planes moved ``r``
+    inward. Edges along (or beyond) the image border are not moved: a table running off the
+    image keeps its edge pixels. ``P`` (N, 2): vertices (u, v) counter-clockwise in (u, v)."""
+    Q = np.roll(P, -1, axis=0)
+    e = Q - P
+    L = np.hypot(e[:, 0], e[:, 1])
+    ok = L > 1e-12
+    P, e, L, Q = P[ok], e[ok], L[ok], Q[ok]
+    n = np.stack([-e[:, 1], e[:, 0]], axis=1) / L[:, None]  # inward (left of a CCW edge)
+    lo, hi = -0.5 + 1e-9, np.array([W - 0.5, H - 0.5]) - 1e-9
+    border = (((P[:, 0] <= lo) & (Q[:, 0] <= lo)) | ((P[:, 1] <= lo) & (Q[:, 1] <= lo))
+              | ((P[:, 0] >= hi[0]) & (Q[:, 0] >= hi[0])) | ((P[:, 1] >= hi[1]) & (Q[:, 1] >= hi[1])))
+    thr = np.where(border, 0.0, float(r)) + np.einsum("ij,ij->i", P, n)
+    u = np.arange(W, dtype=np.float64)
+    v = np.arange(H, dtype=np.float64)
+    region = np.ones((H, W), dtype=bool)
+    for (nx, ny), t in zip(n, thr):
+        region &= (ny * v)[:, None] + (nx * u)[None, :] >= t
     return region
 
 
@@ -390,7 +405,16 @@ def frame_with_support(frame: Frame, params: SupportParams, rng: np.random.Gener
         frame.info.setdefault("pose_source", "render")
         if frame.masks is not None:
             frame.info.setdefault("masks_source", "render")
-    elif frame.info.get("pose_source", "support") == "support" and support is not None:
-        frame.cam_to_base = base_from_plane(support.plane)
+    elif frame.info.get("pose_source", "support") == "support":
+        if support is not None:
+            frame.cam_to_base = base_from_plane(support.plane)
+        elif np.array_equal(frame.cam_to_base, np.eye(4)):  # left to us by the loader
+            from .captures import estimate_table_frame
+            from .errors import BadInput
+
+            try:  # no support surface: the dominant plane, for the descriptors' sake
+                frame.cam_to_base = estimate_table_frame(frame.depth, frame.K, rng)
+            except BadInput:
+                pass
         frame.info["pose_source"] = "support"
     return attach_support(frame, params, rng, support=support)
