@@ -2,7 +2,11 @@
 on the objects, and the time of pose + support + candidates, in one process (prints figures; no
 assertions).
 
-    python bench/bench_real_frames.py [--repeats 3]
+    python bench/bench_real_frames.py [--repeats 3] [--seeds 10]
+
+Then rendered scenes (bin, turntable, robot base, oblique tabletop, structured-light holes in a
+bin and on a tabletop) through the same logic with their masks ignored: candidate centres on an
+object's mask, objects reached.
 
 "before" reproduces the previous rule in-process: the dominant plane as the table
 (``estimate_table_frame``), foreground above it, the metric workspace box of
@@ -91,6 +95,7 @@ def _after(files, spec, name):
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--seeds", type=int, default=10, help="rendered scenes per kind (0: none)")
     args = ap.parse_args()
     print(f"{'':<22}{'before: load + dominant plane':>34}   {'after: load + support surface':>34}")
     print(f"{'frame':<22}{'n':>5}{'on obj':>8}{'frame ms':>10}{'cand ms':>9}   "
@@ -112,6 +117,49 @@ def main() -> None:
               f"{a[0]:>5}{a[1]:>8}{a[2] * 1e3:>10.0f}{a[3] * 1e3:>9.0f}{fr_r[-1]:>9.2f}{tot_r[-1]:>9.2f}")
     print(f"median ratio after/before over {len(fr_r)} frames: frames stage (load + pose/support) "
           f"{np.median(fr_r):.2f}, frames + candidates {np.median(tot_r):.2f}")
+    if args.seeds:
+        rendered(args.seeds)
+
+
+RENDERED = {
+    "bin": {}, "turntable": {"distractor": "turntable"}, "robot_base": {"distractor": "robot_base"},
+    "oblique_tabletop": {"bin_height": 0.0, "camera_tilt_deg": 40.0},
+    "structured_light_bin": {"hole_fraction": 0.3},
+    "structured_light_tabletop": {"hole_fraction": 0.3, "bin_height": 0.0},
+}
+
+
+def rendered(seeds: int) -> None:
+    """Rendered scenes through the real-frame logic (``use_masks=False``): share of candidate
+    centres on an object's ground-truth mask, and of the placed objects that get a candidate."""
+    from graspforge.stages.objects import prepare_object
+    from graspforge.stages.render import RenderParams, render_scene
+
+    ycb = CAPS.parent / "meshes" / "ycb"
+    names = ["005_tomato_soup_can", "006_mustard_bottle", "011_banana", "055_baseball",
+             "061_foam_brick", "009_gelatin_box", "014_lemon", "040_large_marker"]
+    meshes = {n: prepare_object((ycb / n / "textured.obj").read_bytes(), "obj", object_id=n,
+                                source="ycb", path=n, units="m").mesh for n in names}
+    p = CandidateParams(n_candidates=30, use_masks=False)
+    print(f"\nrendered scenes, {seeds} seeds each, 30 candidates, masks ignored (reference: the "
+          "same scenes with their ground-truth masks)")
+    print(f"{'scene':<28}{'candidates':>11}{'on objects':>12}{'objects reached':>17}{'with masks':>12}")
+    for kind, kw in RENDERED.items():
+        n = on = objs = reached = ref = 0
+        for seed in range(seeds):
+            rng = np.random.default_rng(seed)
+            ids = [names[i] for i in np.sort(rng.choice(len(names), size=int(rng.integers(3, 7)), replace=False))]
+            f = render_scene({o: meshes[o] for o in ids}, scene_id=f"{kind}-{seed}",
+                             params=RenderParams(**kw), rng=rng)
+            frame_with_support(f, SupportParams(), np.random.default_rng(seed), kind="rendered")
+            tab = generate_candidates(f, params=p, rng=np.random.default_rng(seed))
+            u, v = (np.rint(tab.column(c).to_numpy()).astype(int) for c in ("u", "v"))
+            n, on = n + len(u), on + int((f.masks[v, u] > 0).sum())
+            objs, reached = objs + len(f.objects), reached + len(set(f.masks[v, u]) - {0})
+            tm = generate_candidates(f, params=CandidateParams(n_candidates=30, spread="always"),
+                                     rng=np.random.default_rng(seed))
+            ref += len(set(tm.column("object_index").to_pylist()) - {0})
+        print(f"{kind:<28}{n:>11}{on / max(n, 1):>12.1%}{f'{reached}/{objs}':>17}{f'{ref}/{objs}':>12}")
 
 
 if __name__ == "__main__":

@@ -276,6 +276,7 @@ FRAMES = DatasetSpec(
             ("support_inlier_share", pa.float64()),  # share of valid-depth pixels on the support plane
             ("workspace_share", pa.float64()),  # share of the image inside the workspace
             ("workspace_source", pa.string()),  # auto, mask, polygon, box_px, box
+            ("workspace_margin_px", pa.float64()),  # auto: the region's erosion, px (objects are segmented within it)
             ("masks_source", pa.string()),  # render, segmask; null without masks
             ("pose_source", pa.string()),  # declared, support (estimated from the support plane), render
             ("color_resampled", pa.string()),  # "WxH->WxH" when colour was resampled to the depth grid

@@ -135,6 +135,9 @@ class CandidateParams:
         Smallest fingertip height above the table the centre clamp keeps, m.
     min_height_m : float
         Foreground threshold above the table plane when the frame has no masks, m.
+    min_height_per_m2 : float
+        Added to it per squared metre of depth (``min_height_m + min_height_per_m2 · z²``: about
+        three standard deviations of RGB-D axial noise at 1.2 m), 1/m.
     workspace_x, workspace_y : (float, float)
         Workspace box in the base frame, m.
     workspace_z : (float, float)
@@ -190,6 +193,10 @@ class CandidateParams:
         objects: a segment thinner than ``thin_structure_m`` (minor extent) that belongs to a
         bridged whole longer than ``max_instance_extent_m`` is structure (a bin wall broken
         into pieces by structured-light holes), m.
+    wall_height_m : float
+        A segment thinner than ``thin_structure_m``, at least three times as long as it is
+        thin and rising more than this above the support is a wall or a piece of one (a bin
+        wall cut up by holes), not an object lying there, m.
     instance_erosion_px : int
         The jump-free foreground is eroded by this many pixels before its components are
         labelled (the eroded-away pixels then join the nearest component), px.
@@ -217,6 +224,7 @@ class CandidateParams:
     fingertip_beyond_center_m: float | None = None
     tip_clearance_m: float = 0.005
     min_height_m: float = 0.005
+    min_height_per_m2: float = 0.003
     workspace_x: tuple[float, float] = (0.2, 0.8)
     workspace_y: tuple[float, float] = (-0.4, 0.4)
     workspace_z: tuple[float, float] = (-0.02, 0.4)
@@ -247,6 +255,7 @@ class CandidateParams:
     instance_erosion_px: int = 2
     structure_gap_m: float = 0.03
     thin_structure_m: float = 0.02
+    wall_height_m: float = 0.04
     max_per_instance: int = 0
     spread: str = "depth"
     max_fill_px: int = 12
@@ -289,7 +298,7 @@ class CandidateParams:
                   "antipodal_weight", "balance_weight", "centre_weight", "opening_weight",
                   "failure_penalty", "min_instance_area_m2", "max_instance_extent_m",
                   "border_extent_m", "instance_jump_m", "instance_jump_per_m",
-                  "structure_gap_m", "thin_structure_m"):
+                  "structure_gap_m", "thin_structure_m", "wall_height_m", "min_height_per_m2"):
             v = getattr(self, f)
             if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
                 raise ValueError(f"{f} must be a number, got {v!r}")
@@ -514,7 +523,8 @@ class Prepared:
     workspace : bool (H, W)
         Pixels candidates may be centred on.
     foreground : bool (H, W)
-        Object pixels inside the workspace.
+        Object pixels (of the hypotheses): inside the workspace, or within the automatic
+        workspace's margin of it.
     labels : int32 (H, W)
         Object hypothesis of each foreground pixel (1..n), 0 elsewhere.
     n_instances : int
@@ -618,8 +628,8 @@ def _bbox(mask: np.ndarray, pad: int) -> tuple[slice, slice]:
 
 
 def _segments(frame: Frame, depth: np.ndarray, fg: np.ndarray, p: "CandidateParams",
-              hole: np.ndarray | None = None, above: np.ndarray | None = None
-              ) -> tuple[np.ndarray, int, dict]:
+              hole: np.ndarray | None = None, above: np.ndarray | None = None,
+              height: np.ndarray | None = None) -> tuple[np.ndarray, int, dict]:
     """Object hypotheses from depth: 4-connected foreground pixels without a depth jump
     between them (connected in 3-D, not only in the image), jump pixels given to the nearest
     segment; segments too small, too long, or long and running off the image are dropped, and
@@ -677,6 +687,11 @@ def _segments(frame: Frame, depth: np.ndarray, fg: np.ndarray, p: "CandidatePara
         border[edge_labels] = True
     small = area < p.min_instance_area_m2
     long_ = (extent > p.max_instance_extent_m) | (in_long & (minor < p.thin_structure_m))
+    if height is not None:  # a wall (piece): thin, elongated and tall, unlike a lying object
+        top = np.zeros(n + 1)
+        np.maximum.at(top, ll, np.where(np.isfinite(height[vv, uu]), height[vv, uu], 0.0))
+        long_ |= ((minor < p.thin_structure_m) & (extent > 3.0 * minor)
+                  & (top > p.wall_height_m))
     off = border & (extent > p.border_extent_m)
     keep = ~(small | long_ | off)
     keep[0] = False
@@ -685,6 +700,20 @@ def _segments(frame: Frame, depth: np.ndarray, fg: np.ndarray, p: "CandidatePara
     new = np.zeros(n + 1, dtype=np.int32)
     new[keep] = np.arange(1, int(keep.sum()) + 1, dtype=np.int32)
     return new[lab], int(keep.sum()), dropped
+
+
+def _grown(ws: np.ndarray, r: float) -> np.ndarray:
+    """The workspace grown back by the automatic workspace's margin ``r`` px: objects are
+    segmented over the whole support region (an object at its edge keeps its outline), their
+    centres stay inside the workspace."""
+    from scipy import ndimage
+
+    if r < 1 or ws.all() or not ws.any():
+        return ws
+    box = _bbox(ws, int(np.ceil(r)) + 1)
+    out = np.zeros_like(ws)
+    out[box] = ndimage.distance_transform_edt(~ws[box]) <= r
+    return out
 
 
 def prepare(frame: Frame, p: "CandidateParams") -> Prepared:
@@ -715,9 +744,10 @@ def prepare(frame: Frame, p: "CandidateParams") -> Prepared:
         labels = np.where(fg, m, 0).astype(np.int32)
         n = int(len(np.unique(labels[labels > 0])))
         return Prepared(depth, real, height, ws, fg, labels, n, "masks", {})
-    above = valid & (height > p.min_height_m)
-    fg = above & ws
-    labels, n, dropped = _segments(frame, depth, fg, p, hole=~real, above=above)
+    # the threshold grows with range like the sensor's axial noise (far table = speckle)
+    above = valid & (height > p.min_height_m + p.min_height_per_m2 * np.square(np.nan_to_num(depth)))
+    fg = above & _grown(ws, float(frame.info.get("workspace_margin_px", 0.0)))
+    labels, n, dropped = _segments(frame, depth, fg, p, hole=~real, above=above, height=height)
     return Prepared(depth, real, height, ws, labels > 0, labels, n, "depth", dropped)
 
 
@@ -821,7 +851,7 @@ def evaluate_lines(frame: Frame, p: CandidateParams, prep: Prepared | None = Non
     m, stride = int(round(p.margin_px * sc)), max(1, int(round(p.stride_px * sc)))
     gv, gu = np.mgrid[m:max(h - m, m):stride, m:max(w - m, m):stride]
     gu, gv = gu.reshape(-1), gv.reshape(-1)
-    sel = fg[gv, gu] & prep.real[gv, gu]  # centres on measured depth only
+    sel = fg[gv, gu] & prep.real[gv, gu] & prep.workspace[gv, gu]  # measured depth, in the workspace
     gu, gv = gu[sel], gv[sel]
     a = _approach_cam(frame)
     surf = backproject(K, gu, gv, depth[gv, gu])  # (P, 3)

@@ -129,7 +129,7 @@ class Frame:
         Pixels within the plane's inlier distance.
     info : dict
         Provenance (JSON values): ``workspace_source`` ("auto", "mask", "polygon", "box_px",
-        "box", "layout"), ``masks_source`` ("render", "segmask"), ``color_resampled``
+        "box", "none"), ``workspace_margin_px`` (the automatic workspace's erosion), ``masks_source`` ("render", "segmask"), ``color_resampled``
         ("WxH->WxH"), ``pose_source`` ("declared", "support", "render").
     """
 
@@ -204,6 +204,7 @@ def frame_record(frame: Frame, *, source: str, kind: str) -> tuple[dict, dict[st
         "workspace_share": (None if frame.workspace is None
                             else float(np.asarray(frame.workspace, dtype=bool).mean())),
         "workspace_source": frame.info.get("workspace_source"),
+        "workspace_margin_px": frame.info.get("workspace_margin_px"),
         "masks_source": frame.info.get("masks_source") if frame.masks is not None else None,
         "pose_source": frame.info.get("pose_source"),
         "color_resampled": frame.info.get("color_resampled"),
@@ -234,8 +235,8 @@ def frame_from_record(row: dict, arrays: dict[str, np.ndarray]) -> Frame:
     objects = [SceneObject(oid, np.asarray(pose, dtype=np.float64).reshape(4, 4), bool(refl))
                for oid, pose, refl in zip(row["object_ids"], row["object_poses"], row["reflective"])]
     plane = row.get("support_plane")
-    info = {k: row[k] for k in ("workspace_source", "masks_source", "pose_source", "color_resampled")
-            if row.get(k) is not None}
+    info = {k: row[k] for k in ("workspace_source", "workspace_margin_px", "masks_source",
+                                "pose_source", "color_resampled") if row.get(k) is not None}
     return Frame(
         frame_id=row["frame_id"], color=arrays["color"], depth=arrays["depth"],
         K=np.asarray(row["K"], dtype=np.float64).reshape(3, 3),

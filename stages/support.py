@@ -33,7 +33,12 @@ components holding at least ``min_component_share`` of the largest (only those l
 another one's holes when there are such: a bin's floor inside the table around the bin, whose
 walls separate the two), their convex hull (objects
 lying on the surface, and those at its edge, occlude it: the hull gives their footprint back),
-eroded by ``workspace_margin_m`` (converted to pixels at the inliers' median depth). A catalog
+eroded by ``workspace_margin_m`` (converted to pixels at the inliers' median depth; a quarter of
+it for an enclosed floor, whose walls bound it already and which objects lean against). Objects
+are segmented over the region before the erosion; only candidate centres must lie inside it.
+A support cell holds mostly inliers and little measured off the plane (a wall thinner than a
+cell still separates), sensor holes are neither support nor structure, and a component that
+touches the image border is never an enclosed floor. A catalog
 workspace (mask image, pixel polygon or box, metric box) replaces it.
 """
 from __future__ import annotations
@@ -250,8 +255,11 @@ def support_region(support: Support, depth: np.ndarray, K: np.ndarray,
         return pad.reshape(hc, g, wc, g).sum(axis=(1, 3))
 
     nvalid = cell_sum(np.isfinite(depth))
-    holes = nvalid < 0.5 * g * g  # mostly invalid depth: unknown, may be bridged
-    cells = cell_sum(support.inliers) >= 0.5 * np.maximum(nvalid, 1.0)
+    holes = nvalid < 0.5 * g * g  # mostly invalid depth: unknown
+    ninl = cell_sum(support.inliers)
+    # a support cell is mostly inliers and holds almost nothing measured off the plane: a wall
+    # thinner than a cell, straddling two, must still cut the floor from the table around it
+    cells = (ninl >= 0.5 * np.maximum(nvalid, 1.0)) & (nvalid - ninl <= 0.15 * g * g)
     cells &= ~holes  # holes join nothing: a wall broken by holes still separates
     lab, n = ndimage.label(cells)  # 4-connected: a one-cell wall separates
     if n == 0:
@@ -273,6 +281,8 @@ def support_region(support: Support, depth: np.ndarray, K: np.ndarray,
     zin = depth[support.inliers]
     zref = float(np.median(zin)) if zin.size else 1.0
     r = params.workspace_margin_m * float(K[0, 0]) / max(zref, 1e-6)
+    if inner is not None:
+        r *= 0.25  # a floor enclosed by walls: they bound it already (objects lean on them)
     return _eroded_polygon(corners[hull.vertices], H, W, r)
 
 
@@ -309,6 +319,7 @@ def _enclosed_floor(lab, keep, sizes, cells, holes, params):
     from scipy import ndimage
 
     measured = ~cells & ~holes  # walls and objects
+    edge_comps = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
     best = None
     for i in keep:
         A = (lab == i) | holes
@@ -322,6 +333,7 @@ def _enclosed_floor(lab, keep, sizes, cells, holes, params):
             R = reg == r
             ok[r] = measured[R].sum() >= 0.1 * R.sum()
         inside = np.unique(lab[ok[reg] & (reg > 0) & (lab > 0)])
+        inside = inside[~np.isin(inside, edge_comps)]  # a floor inside a ring is in view
         if not len(inside):
             continue
         tot = sizes[inside - 1].sum()
@@ -381,6 +393,11 @@ def attach_support(frame: Frame, params: SupportParams, rng: np.random.Generator
         else:
             frame.workspace = support_region(support, frame.depth, frame.K, params)
             frame.info["workspace_source"] = "auto"
+            zin = frame.depth[support.inliers]
+            zref = float(np.median(zin)) if zin.size else 1.0
+            # objects are segmented within the margin too (centres stay inside the workspace)
+            frame.info["workspace_margin_px"] = round(
+                params.workspace_margin_m * float(frame.K[0, 0]) / max(zref, 1e-6), 3)
     return frame
 
 

@@ -24,12 +24,9 @@ SCENES = {
     "turntable": {"distractor": "turntable"},
     "robot_base": {"distractor": "robot_base"},
     "oblique_tabletop": {"bin_height": 0.0, "camera_tilt_deg": 40.0},
-    "structured_light": {"hole_fraction": 0.3, "bin_height": 0.0},
+    "structured_light_bin": {"hole_fraction": 0.3},
+    "structured_light_tabletop": {"hole_fraction": 0.3, "bin_height": 0.0},
 }
-#: The known gap: 30 % blob holes cut 10 cm bin walls into short pieces inside the bin floor's
-#: workspace, and some of those pieces pass as objects (measured 55/90 and 65/90 on the three
-#: seeds, packed and spread layouts). Asserted so a regression, or a fix, shows.
-HOLES_IN_A_BIN = {"hole_fraction": 0.3}
 SEEDS = (0, 1, 2)
 
 
@@ -44,7 +41,7 @@ def meshes():
 
 
 def _scene(meshes, kind, seed):
-    params = RenderParams(objects_per_scene=(3, 5), **(HOLES_IN_A_BIN if kind == "holes_bin" else SCENES[kind]))
+    params = RenderParams(objects_per_scene=(3, 5), **SCENES[kind])
     rng = np.random.default_rng(seed)
     k = int(rng.integers(3, 6))
     ids = [OBJECTS[i] for i in np.sort(rng.choice(len(OBJECTS), size=k, replace=False))]
@@ -55,7 +52,7 @@ def _scene(meshes, kind, seed):
 @pytest.mark.parametrize("kind", sorted(SCENES))
 def test_depth_only_candidates_land_on_objects(meshes, kind):
     p = CandidateParams(n_candidates=30, use_masks=False)
-    on, total = 0, 0
+    on = total = objects = reached = 0
     for seed in SEEDS:
         f = _scene(meshes, kind, seed)
         # the support found from depth is the table (exact plane z = table_z in the base frame)
@@ -70,21 +67,14 @@ def test_depth_only_candidates_land_on_objects(meshes, kind):
         assert tab.num_rows >= 10, f"{kind} seed {seed}: {tab.num_rows} candidates"
         on += int((f.masks[v, u] > 0).sum())
         total += len(u)
-        if kind == "structured_light":
+        objects += len(f.objects)
+        reached += len(set(f.masks[v, u]) - {0})
+        if kind.startswith("structured_light"):
             assert np.isnan(f.depth).mean() > 0.28
             assert np.all(np.isfinite(f.depth[v, u]))
     assert on / total >= 0.95, f"{kind}: {on}/{total} candidate centres on an object"
-
-
-def test_holes_in_a_bin_known_gap(meshes):
-    p = CandidateParams(n_candidates=30, use_masks=False)
-    on = total = 0
-    for seed in SEEDS:
-        f = _scene(meshes, "holes_bin", seed)
-        tab = generate_candidates(f, params=p, rng=np.random.default_rng(seed))
-        u, v = (np.rint(tab.column(c).to_numpy()).astype(int) for c in ("u", "v"))
-        on, total = on + int((f.masks[v, u] > 0).sum()), total + len(u)
-    assert on / total >= 0.55
+    # candidates spread over the objects: most placed objects get some
+    assert reached >= 0.6 * objects, f"{kind}: {reached} of {objects} objects reached"
 
 
 def test_masks_and_depth_agree_on_the_default_bin(meshes):
