@@ -133,6 +133,19 @@ def _model_lines(store, cur: dict, manifest: dict) -> list[str]:
     return lines
 
 
+def _flagged_frames(result) -> list[dict] | None:
+    """Frames of the run's committed frame_diagnostics with too few candidates (None: no such
+    dataset in the run)."""
+    info = result.manifest.get("outputs", {}).get("frame_diagnostics")
+    if not info:
+        return None
+    from .store import Store
+
+    t = Store(result.manifest["store"]).read_dataset(
+        "frame_diagnostics", info, columns=["frame_id", "candidates", "flagged", "reason"])
+    return [{k: r[k] for k in ("frame_id", "candidates", "reason")} for r in t.to_pylist() if r["flagged"]]
+
+
 def _write_summary(path: str | None, status: str, code: int, error: str | None, result=None) -> None:
     """The machine-readable run summary for alerting, written atomically after every run."""
     if not path:
@@ -144,7 +157,9 @@ def _write_summary(path: str | None, status: str, code: int, error: str | None, 
                            "manifest": None}
     if result is not None:
         doc.update({"run_id": result.run_id, "committed": result.committed,
-                    "quarantined": len(result.quarantined), "stages": result.manifest["stages"],
+                    "quarantined": len(result.quarantined),
+                    "frames_flagged": _flagged_frames(result),
+                    "stages": result.manifest["stages"],
                     "outputs": {k: v["rows"] for k, v in result.manifest["outputs"].items()},
                     "manifest": str(result.manifest_path)})
     atomic_write_bytes(Path(path).expanduser().resolve(), json.dumps(doc, indent=1).encode())

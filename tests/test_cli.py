@@ -116,3 +116,22 @@ def test_a_locked_store_exits_4_and_says_so_in_the_summary(tmp_path):
     summary = json.loads((tmp_path / "s.json").read_text())
     assert summary["status"] == "locked" and summary["exit_code"] == 4
     assert not (store / "cache").exists() and not (store / "current.json").exists()
+
+
+def test_frames_with_too_few_candidates_are_named_in_the_summary_and_its_json(tmp_path):
+    """A real frame whose declared workspace holds no object: never a silent zero."""
+    from tests.helpers import SHARED
+
+    rs = SHARED / "captures" / "realsense_tabletop" / "npz"
+    cat = tmp_path / "catalog.yaml"
+    cat.write_text(yaml.safe_dump({"root": str(rs), "sources": {
+        "ok": {"kind": "captures", "format": "npz", "glob": "mustard.npz", "depth_units": "m"},
+        "corner": {"kind": "captures", "format": "npz", "glob": "sugar.npz", "depth_units": "m",
+                   "workspace": {"box_px": [0, 0, 30, 30]}}}}))
+    p = gf("run", "--catalog", cat, "--store", tmp_path / "store", "--workers", "1", "--only",
+           "frame_diagnostics", "--no-report", "--summary-json", tmp_path / "s.json")
+    assert "few cands    1 of 2 frame(s) below min_candidates:" in p.stdout
+    assert "corner-sugar (0): no foreground inside the workspace" in p.stdout
+    flagged = json.loads((tmp_path / "s.json").read_text())["frames_flagged"]
+    assert [f["frame_id"] for f in flagged] == ["corner-sugar"]
+    assert flagged[0]["candidates"] == 0 and flagged[0]["reason"].startswith("no foreground")
