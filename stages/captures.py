@@ -984,19 +984,9 @@ def estimate_table_frame(depth: np.ndarray, K: np.ndarray, rng: np.random.Genera
         ``cam_to_base``.
     """
     from .render import backproject
+    from .support import base_from_plane
 
     pts = backproject(depth, K).reshape(-1, 3)
     pts = pts[np.isfinite(pts).all(axis=1)]
     n, d, _ = fit_plane(pts, rng, **fit)
-    ez = n  # toward the camera (d >= 0)
-    ex = np.array([1.0, 0.0, 0.0]) - n * n[0]
-    if np.linalg.norm(ex) < 1e-6:
-        ex = np.array([0.0, 1.0, 0.0]) - n * n[1]
-    ex /= np.linalg.norm(ex)
-    ey = np.cross(ez, ex)
-    B = np.stack([ex, ey, ez], axis=1)  # base axes in camera coordinates
-    o = -d * n
-    T = np.eye(4)
-    T[:3, :3] = B.T
-    T[:3, 3] = -B.T @ o
-    return T
+    return base_from_plane(np.array([*n, d]))

@@ -243,6 +243,12 @@ def support_region(support: Support, depth: np.ndarray, K: np.ndarray,
                    params: SupportParams = SupportParams()) -> np.ndarray:
     """The pixels of the support surface's region, bool (H, W): the convex hull of its main
     inlier components on the coarse grid, eroded by ``workspace_margin_m`` (module docstring)."""
+    return _region(support, depth, K, params)[0]
+
+
+def _region(support: Support, depth: np.ndarray, K: np.ndarray, params: SupportParams
+            ) -> tuple[np.ndarray, float]:
+    """:func:`support_region` and the erosion it used, px."""
     from scipy import ndimage
     from scipy.spatial import ConvexHull, QhullError
 
@@ -263,7 +269,7 @@ def support_region(support: Support, depth: np.ndarray, K: np.ndarray,
     cells &= ~holes  # holes join nothing: a wall broken by holes still separates
     lab, n = ndimage.label(cells)  # 4-connected: a one-cell wall separates
     if n == 0:
-        return np.zeros((H, W), dtype=bool)
+        return np.zeros((H, W), dtype=bool), 0.0
     sizes = np.bincount(lab.reshape(-1))[1:]
     comps = np.arange(1, n + 1)
     keep = comps[sizes >= params.min_component_share * sizes.max()]
@@ -277,13 +283,18 @@ def support_region(support: Support, depth: np.ndarray, K: np.ndarray,
     try:
         hull = ConvexHull(corners)
     except QhullError:
-        return np.zeros((H, W), dtype=bool)
-    zin = depth[support.inliers]
-    zref = float(np.median(zin)) if zin.size else 1.0
-    r = params.workspace_margin_m * float(K[0, 0]) / max(zref, 1e-6)
+        return np.zeros((H, W), dtype=bool), 0.0
+    r = _margin_px(support, depth, K, params)
     if inner is not None:
         r *= 0.25  # a floor enclosed by walls: they bound it already (objects lean on them)
-    return _eroded_polygon(corners[hull.vertices], H, W, r)
+    return _eroded_polygon(corners[hull.vertices], H, W, r), r
+
+
+def _margin_px(support: Support, depth: np.ndarray, K: np.ndarray, params: SupportParams) -> float:
+    """``workspace_margin_m`` in pixels at the support inliers' median depth."""
+    zin = depth[support.inliers]
+    zref = float(np.median(zin)) if zin.size else 1.0
+    return params.workspace_margin_m * float(K[0, 0]) / max(zref, 1e-6)
 
 
 def _eroded_polygon(P: np.ndarray, H: int, W: int, r: float) -> np.ndarray:
@@ -391,13 +402,11 @@ def attach_support(frame: Frame, params: SupportParams, rng: np.random.Generator
             frame.workspace = np.zeros(frame.depth.shape, dtype=bool)
             frame.info["workspace_source"] = "none"
         else:
-            frame.workspace = support_region(support, frame.depth, frame.K, params)
+            frame.workspace, r = _region(support, frame.depth, frame.K, params)
             frame.info["workspace_source"] = "auto"
-            zin = frame.depth[support.inliers]
-            zref = float(np.median(zin)) if zin.size else 1.0
-            # objects are segmented within the margin too (centres stay inside the workspace)
-            frame.info["workspace_margin_px"] = round(
-                params.workspace_margin_m * float(frame.K[0, 0]) / max(zref, 1e-6), 3)
+            # objects are segmented within workspace_margin_m of the workspace (centres stay
+            # inside): an object leaning on a bin wall keeps its outline
+            frame.info["workspace_margin_px"] = round(_margin_px(support, frame.depth, frame.K, params), 3)
     return frame
 
 

@@ -93,3 +93,25 @@ def test_masks_and_depth_agree_on_the_default_bin(meshes):
     for k in set(inst):
         objs = set(f.masks[v[inst == k], u[inst == k]]) - {0}
         assert len(objs) == 1
+
+
+def test_a_real_frame_with_a_declared_pose_uses_it_and_the_metric_box(meshes):
+    """A rendered frame stripped to what a real capture has (no masks, no layout, the true pose
+    declared): the pose is kept, the table height comes from the support surface, the metric
+    workspace box applies and candidates land on the objects."""
+    from graspforge.stages.candidates import table_z
+    from graspforge.stages.frame import Frame
+
+    f = _scene(meshes, "oblique_tabletop", 4)
+    truth = f.masks
+    real = Frame(frame_id="declared", color=f.color, depth=f.depth, K=f.K,
+                 cam_to_base=f.cam_to_base.copy(), info={"pose_source": "declared"})
+    frame_with_support(real, SupportParams(), np.random.default_rng(0), kind="real")
+    np.testing.assert_array_equal(real.cam_to_base, f.cam_to_base)
+    assert abs(table_z(real) - f.layout.table_z) < 0.003
+    box = CandidateParams(n_candidates=30, workspace_x=(0.45, 0.8))  # the bin's +x half only
+    tab = generate_candidates(real, params=box, rng=np.random.default_rng(0))
+    u, v = (np.rint(tab.column(c).to_numpy()).astype(int) for c in ("u", "v"))
+    assert tab.num_rows >= 10 and (truth[v, u] > 0).mean() >= 0.95
+    cb = np.asarray(tab.column("center_base").to_pylist())
+    assert cb[:, 0].min() >= 0.45
