@@ -276,7 +276,10 @@ def _with_support(frame, ctx: UnitContext):
 def _candidates(ctx: UnitContext) -> UnitOutput:
     from graspforge.stages.candidates import generate_candidates
 
-    return UnitOutput(table=generate_candidates(ctx.frame(), params=ctx.params, rng=ctx.rng))
+    stats: dict = {}
+    table = generate_candidates(ctx.frame(), params=ctx.params, rng=ctx.rng, stats=stats)
+    # the search's frame statistics ride along for frame_diagnostics (not part of the dataset)
+    return UnitOutput(table=table, arrays={"frame_stats": stats["frame"]})
 
 
 def _descriptors(ctx: UnitContext) -> UnitOutput:
@@ -307,7 +310,8 @@ def _frame_diagnostics(ctx: UnitContext) -> UnitOutput:
     return UnitOutput(table=diagnose_frame(ctx.frame(), ctx.load_table("candidates"),
                                            params=ctx.params,
                                            candidate_params=ctx.stage_params["candidates"],
-                                           source=e.source, kind=e.kind))
+                                           source=e.source, kind=e.kind,
+                                           stats=ctx.load_arrays("candidates")["frame_stats"]))
 
 
 def _candidate_labels(ctx: UnitContext) -> UnitOutput:

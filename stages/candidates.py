@@ -970,7 +970,7 @@ def evaluate_lines(frame: Frame, p: CandidateParams, prep: Prepared | None = Non
 
 
 def generate_candidates(frame: Frame, *, params: CandidateParams,
-                        rng: np.random.Generator) -> pa.Table:
+                        rng: np.random.Generator, stats: dict | None = None) -> pa.Table:
     """Grasp candidates of one frame, in rank order (see the module docstring for the rules).
 
     Parameters
@@ -979,6 +979,9 @@ def generate_candidates(frame: Frame, *, params: CandidateParams,
     params : CandidateParams
     rng : numpy.random.Generator
         Breaks exact score ties only.
+    stats : dict or None
+        If given, ``stats["frame"]`` receives the search's frame statistics
+        (:func:`graspforge.stages.diagnostics.frame_stats`) for the frame's diagnostics.
 
     Returns
     -------
@@ -995,6 +998,10 @@ def generate_candidates(frame: Frame, *, params: CandidateParams,
         raise BadInput(f"frame {frame.frame_id}: no valid depth")
     prep = prepare(frame, p)
     e = evaluate_lines(frame, p, prep)
+    if stats is not None:
+        from .diagnostics import frame_stats
+
+        stats["frame"] = frame_stats(prep, e if prep.n_instances else None)
     gu, gv, centre, angles, axes, a = (e[k] for k in ("gu", "gv", "centre", "angles", "axes",
                                                         "approach"))
     P, A = len(gu), len(angles)

@@ -26,7 +26,7 @@ from graspforge.schemas import FRAME_DIAGNOSTICS
 from .candidates import CandidateParams, evaluate_lines, prepare
 from .frame import Frame
 
-__all__ = ["DiagnosticsParams", "diagnose_frame"]
+__all__ = ["DiagnosticsParams", "diagnose_frame", "frame_stats", "STAT_KEYS"]
 
 
 @dataclass(frozen=True)
@@ -54,8 +54,39 @@ class DiagnosticsParams:
         object.__setattr__(self, "min_valid_share", float(w))
 
 
+#: Frame statistics the candidate search measures (:func:`frame_stats`), in the order of the
+#: float64 vector the ``candidates`` unit stores beside its table.
+STAT_KEYS = ("foreground_share", "workspace_share", "instances", "lines", "antipodal_lines",
+             "passing_lines", "dropped_small", "dropped_long", "dropped_border", "from_masks")
+
+
+def frame_stats(prep, lines: dict | None) -> np.ndarray:
+    """The statistics of one frame's candidate search, float64 (len(STAT_KEYS),).
+
+    Parameters
+    ----------
+    prep : graspforge.stages.candidates.Prepared
+    lines : dict or None
+        :func:`~graspforge.stages.candidates.evaluate_lines` of the frame (None: not evaluated,
+        no object hypothesis).
+    """
+    ws = prep.workspace
+    out = {"foreground_share": float(prep.foreground.sum() / ws.sum()) if ws.any() else 0.0,
+           "workspace_share": float(ws.mean()), "instances": prep.n_instances,
+           "lines": 0, "antipodal_lines": 0, "passing_lines": 0,
+           "from_masks": float(prep.source == "masks")}
+    if lines is not None:
+        ok = lines["fit"] & lines["antipodal"] & lines["gap"] & lines["fingers"] & lines["palm"]
+        out.update(lines=ok.size, antipodal_lines=int(lines["antipodal"].sum()),
+                   passing_lines=int(ok.sum()))
+    for k in ("small", "long", "border"):
+        out[f"dropped_{k}"] = prep.dropped.get(k, 0)
+    return np.array([float(out[k]) for k in STAT_KEYS], dtype=np.float64)
+
+
 def diagnose_frame(frame: Frame, candidates: pa.Table, *, params: DiagnosticsParams,
-                   candidate_params: CandidateParams, source: str, kind: str) -> pa.Table:
+                   candidate_params: CandidateParams, source: str, kind: str,
+                   stats: np.ndarray | None = None) -> pa.Table:
     """The ``frame_diagnostics`` row of one frame.
 
     Parameters
@@ -69,6 +100,9 @@ def diagnose_frame(frame: Frame, candidates: pa.Table, *, params: DiagnosticsPar
         The params the candidates were generated with.
     source, kind : str
         The frame's catalog source and kind (``real`` / ``rendered``).
+    stats : float64 (len(STAT_KEYS),) or None
+        :func:`frame_stats` as the candidate search measured them (the pipeline stores them
+        with the candidates); None: measured here again.
 
     Returns
     -------
@@ -76,51 +110,44 @@ def diagnose_frame(frame: Frame, candidates: pa.Table, *, params: DiagnosticsPar
         One row, FRAME_DIAGNOSTICS schema.
     """
     p = candidate_params
+    if stats is None:
+        prep = prepare(frame, p)
+        stats = frame_stats(prep, evaluate_lines(frame, p, prep) if prep.n_instances else None)
+    st = dict(zip(STAT_KEYS, np.asarray(stats, dtype=np.float64).tolist()))
     n = int(candidates.num_rows)
     depth = np.asarray(frame.depth)
     valid_share = float(np.isfinite(depth).mean())
-    prep = prepare(frame, p)
-    ws = prep.workspace
-    ws_share = float(ws.mean())
-    fg_share = float(prep.foreground.sum() / ws.sum()) if ws.any() else 0.0
     sup_share = None
     if frame.support_inliers is not None:
         nv = int(np.isfinite(depth).sum())
         sup_share = float((frame.support_inliers & np.isfinite(depth)).sum() / max(nv, 1))
     flagged = n < params.min_candidates
-    lines = passing = antipodal = 0
-    reason = None
-    if prep.n_instances:
-        e = evaluate_lines(frame, p, prep)
-        ok = e["fit"] & e["antipodal"] & e["gap"] & e["fingers"] & e["palm"]
-        lines, passing, antipodal = int(ok.size), int(ok.sum()), int(e["antipodal"].sum())
-    if flagged:
-        reason = _reason(frame, prep, params, p, valid_share, ws_share, n, lines, passing,
-                         antipodal)
     row = {"frame_id": frame.frame_id, "source": source, "kind": kind, "candidates": n,
            "min_candidates": int(params.min_candidates), "support_inlier_share": sup_share,
-           "foreground_share": fg_share, "valid_depth_share": valid_share,
-           "workspace_share": ws_share, "instances": int(prep.n_instances),
-           "passing_lines": passing, "antipodal_lines": antipodal, "lines": lines,
-           "flagged": bool(flagged), "reason": reason}
+           "foreground_share": st["foreground_share"], "valid_depth_share": valid_share,
+           "workspace_share": st["workspace_share"], "instances": int(st["instances"]),
+           "passing_lines": int(st["passing_lines"]), "antipodal_lines": int(st["antipodal_lines"]),
+           "lines": int(st["lines"]), "flagged": bool(flagged),
+           "reason": _reason(frame, st, params, p, valid_share, n) if flagged else None}
     return pa.Table.from_pylist([row], schema=FRAME_DIAGNOSTICS.schema)
 
 
-def _reason(frame, prep, params, p, valid_share, ws_share, n, lines, passing, antipodal) -> str:
+def _reason(frame, st, params, p, valid_share, n) -> str:
     if valid_share < params.min_valid_share:
         return (f"too little valid depth: {valid_share:.0%} of the pixels (needs "
                 f"{params.min_valid_share:.0%}); check the depth convention and the sensor range")
-    if prep.source == "depth" and frame.support_plane is None and frame.layout is None:
+    if not st["from_masks"] and frame.support_plane is None and frame.layout is None:
         return ("no support surface: no plane facing the camera holds enough of the valid depth; "
                 "declare the frame's workspace (mask, polygon or box) or give object masks")
-    if prep.n_instances == 0:
-        dropped = ", ".join(f"{v} {k}" for k, v in prep.dropped.items() if v)
+    if st["instances"] == 0:
+        dropped = ", ".join(f"{int(st['dropped_' + k])} {k}" for k in ("small", "long", "border")
+                            if st["dropped_" + k])
         return (f"no foreground inside the workspace: nothing rises {p.min_height_m * 1e3:.0f} mm "
-                f"above the support surface in the workspace ({ws_share:.0%} of the image)"
-                + (f"; segments dropped: {dropped}" if dropped else ""))
-    if antipodal == 0:
-        return (f"every line failed the antipodal test: {lines} lines across "
-                f"{prep.n_instances} object hypotheses, no pair of jaw contacts inside the "
+                f"above the support surface in the workspace ({st['workspace_share']:.0%} of the "
+                "image)" + (f"; segments dropped: {dropped}" if dropped else ""))
+    if st["antipodal_lines"] == 0:
+        return (f"every line failed the antipodal test: {int(st['lines'])} lines across "
+                f"{int(st['instances'])} object hypotheses, no pair of jaw contacts inside the "
                 "friction cone")
-    return (f"too few grasp positions: {n} candidates, {passing} of {lines} lines pass every "
-            f"test ({antipodal} antipodal)")
+    return (f"too few grasp positions: {n} candidates, {int(st['passing_lines'])} of "
+            f"{int(st['lines'])} lines pass every test ({int(st['antipodal_lines'])} antipodal)")
