@@ -2,13 +2,15 @@
 
 Open choices (documented here, fixed by :class:`CandidateParams`):
 
-- **Centres.** Pixels of a regular grid (``stride_px``, ``margin_px`` from the border) that are
-  foreground and have valid depth. Foreground = ``masks > 0`` when the frame has masks; else
-  the surface lies more than ``min_height_m`` above the table plane, the plane ``z = table_z``
-  of the base frame (``layout.table_z`` for rendered scenes, ``0`` for real frames, whose base
-  frame has z = 0 on the table; see :func:`table_z`).
-- **Target.** The object under the centre pixel: the pixels with the centre's mask id when the
-  frame has masks, else the whole foreground (label 1, background 0).
+- **Centres.** Pixels of a regular grid (``stride_px``, ``margin_px`` from the border, both
+  scaled for images wider than ``reference_width_px``) that are foreground, inside the frame's
+  workspace and have measured depth (see :func:`prepare`). Foreground = ``masks > 0`` when the
+  frame has masks and ``use_masks``; else the surface lies more than ``min_height_m +
+  min_height_per_m2 · z²`` above the support surface (real frames) or the table plane
+  ``z = table_z`` of the base frame (rendered scenes; see :func:`table_z`), split into object
+  hypotheses connected in 3-D, with structure (bin walls, robot parts) and noise dropped.
+- **Target.** The object under the centre pixel: the pixels with the centre's mask id, or of
+  its object hypothesis.
 - **Approach.** Straight down in the base frame, ``−z_base``, expressed in the camera frame
   (``R^T (0, 0, −1)``), the same for every candidate of a frame. Tilted approaches are a later
   refinement.
@@ -77,7 +79,8 @@ Open choices (documented here, fixed by :class:`CandidateParams`):
   broken by uniform keys from ``rng``, so the result is a pure function of the frame, the params
   and the rng state); greedy non-maximum suppression then keeps a candidate unless an already
   kept one lies within ``nms_radius_px`` pixels AND its angle differs (modulo π) by less than
-  ``nms_angle_tol_rad``. The first ``n_candidates`` kept, in rank order, are returned with
+  ``nms_angle_tol_rad``. On object hypotheses from depth a first pass keeps at most
+  ``max_per_instance`` passing candidates per hypothesis (``spread``), a second fills up. The first ``n_candidates`` kept, in rank order, are returned with
   ``index`` = rank and ``candidate_id = hash_ids(frame_id, "candidate", index)``.
 """
 from __future__ import annotations
@@ -832,9 +835,10 @@ def _footprint_max(Hmax: np.ndarray, K: np.ndarray, origin: np.ndarray, axes: np
 def evaluate_lines(frame: Frame, p: CandidateParams, prep: Prepared | None = None) -> dict:
     """Every (centre, angle) line of a frame with its opening, tests and score (unranked).
 
-    Returns a dict of arrays: ``gu``, ``gv``, ``centre`` (P, …) per centre; ``angles``, ``axes``
-    (A, …) per angle; ``opening``, ``score`` and the boolean tests ``fit``, ``antipodal``,
-    ``gap``, ``fingers``, ``palm`` (P, A); ``approach`` (3,).
+    Returns a dict of arrays: ``gu``, ``gv``, ``centre``, ``instance`` (P, …) per centre;
+    ``angles``, ``axes`` (A, …) per angle; ``opening``, ``score``, ``valid_depth_fraction`` and
+    the boolean tests ``fit``, ``antipodal``, ``gap``, ``fingers``, ``palm`` (P, A);
+    ``approach`` (3,). ``prep`` is :func:`prepare`'s result (computed when None).
     """
     g = p.gripper
     prep = prepare(frame, p) if prep is None else prep
