@@ -28,7 +28,6 @@ TUM = CAPS / "tum_fr1"
 ICL = CAPS / "icl_nuim"
 TUM_XYZ = TUM / "data" / "rgbd_dataset_freiburg1_xyz"
 
-needs_data = pytest.mark.skipif(not CAPS.is_dir(), reason="../shared/data/captures not present")
 
 
 def _camera(folder, name="CAMERA.json"):
@@ -59,7 +58,6 @@ def _plane_rms(frame, threshold=0.01):
 # --------------------------------------------------------------------------- real frames
 
 
-@needs_data
 @pytest.mark.parametrize("path", sorted((RS / "npz").glob("*.npz")) if RS.is_dir() else [],
                          ids=lambda p: p.stem)
 def test_realsense_frames_load_in_metres_with_a_plausible_table(path):
@@ -87,7 +85,6 @@ def test_realsense_frames_load_in_metres_with_a_plausible_table(path):
     np.testing.assert_allclose(T[:3, 3][:2], 0.0, atol=1e-9)
 
 
-@needs_data
 @pytest.mark.parametrize("pair", ["open3d_sample", "fr1_xyz"])
 def test_tum_frames_load_at_5000_units_per_metre(pair):
     color, depth = {"open3d_sample": (TUM / "TUM_color.png", TUM / "TUM_depth.png"),
@@ -109,7 +106,6 @@ def test_tum_frames_load_at_5000_units_per_metre(pair):
     assert 0.3 < height < 5.0 and rms < 0.01
 
 
-@needs_data
 @pytest.mark.parametrize("i", range(5))
 def test_icl_nuim_frames_load_at_1000_units_per_metre(i):
     spec = _png_spec(ICL)
@@ -122,7 +118,6 @@ def test_icl_nuim_frames_load_at_1000_units_per_metre(i):
     assert rms < 0.01
 
 
-@needs_data
 def test_camera_json_forms():
     K, units = _camera(ICL, "camera.json")  # Open3D form: column-major intrinsic_matrix
     np.testing.assert_allclose(K, [[415.69219381653068, 0, 319.5], [0, 415.69219381653068, 239.5],
@@ -351,12 +346,9 @@ def _gn_spec(**kw):
 
 @pytest.fixture(scope="module")
 def gn_files():
-    if not GN.is_dir():
-        pytest.skip("../shared/data/captures/graspnet_example not present")
     return {"color": (GN / "color.png").read_bytes(), "depth": (GN / "depth.png").read_bytes()}
 
 
-@needs_data
 def test_graspnet_workspace_mask_is_the_mask_files_nonzero_pixels(gn_files):
     files = {**gn_files, "workspace_mask": (GN / "workspace_mask.png").read_bytes()}
     f = load_frame(files, frame_id="gn", spec=_gn_spec(workspace=("mask",)),
@@ -379,7 +371,6 @@ def test_graspnet_workspace_mask_is_the_mask_files_nonzero_pixels(gn_files):
                    spec=_gn_spec(workspace=("mask",), cam_to_base=tuple(_T_GN.ravel())))
 
 
-@needs_data
 def test_graspnet_polygon_and_box_px_select_the_expected_pixels(gn_files):
     T = tuple(_T_GN.ravel())
     u0, v0, u1, v1 = 100, 50, 300, 250
@@ -435,7 +426,6 @@ def test_polygon_mask_agrees_with_matplotlib_and_is_even_odd():
         polygon_mask([[0, 0], [5, 5]], (h, w))
 
 
-@needs_data
 def test_graspnet_metric_box_selects_the_pixels_whose_base_points_are_inside(gn_files):
     box = ((-0.15, 0.12), (-0.25, 0.1), (-0.02, 0.08))
     f = load_frame(gn_files, frame_id="m", spec=_gn_spec(workspace=("box", box),
@@ -459,7 +449,6 @@ def test_graspnet_metric_box_selects_the_pixels_whose_base_points_are_inside(gn_
         load_frame(gn_files, frame_id="m", spec=_gn_spec(workspace=("box", box)))
 
 
-@needs_data
 def test_colour_at_twice_the_depth_size_is_box_resampled(gn_files):
     raw = np.array(Image.open(GN / "depth.png"))
     half = raw[::2, ::2]  # a 640x360 depth of the same field of view (16:9)
@@ -514,7 +503,6 @@ def _rs_to_npy(folder, n=0):
     return depth, image, K
 
 
-@needs_data
 def test_npy_depth_loads_identical_to_its_source(tmp_path):
     depth, image, K = _rs_to_npy(tmp_path)
     spec = CaptureSpec(format="npy", K=tuple(K.ravel()))
@@ -598,7 +586,6 @@ def test_segmask_instances_binary_components_and_values():
         segmask_instances(jpg.getvalue(), (40, 50))
 
 
-@needs_data
 def test_segmask_of_a_real_frame_through_load_frame(tmp_path):
     depth, image, K = _rs_to_npy(tmp_path)
     seg = np.zeros(depth.shape, np.uint8)

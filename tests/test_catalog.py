@@ -128,8 +128,6 @@ from tests.helpers import SHARED  # noqa: E402
 
 GN = SHARED / "captures" / "graspnet_example"
 RS = SHARED / "captures" / "realsense_tabletop"
-needs_captures = pytest.mark.skipif(not (GN.is_dir() and RS.is_dir()),
-                                    reason="../shared/data/captures not present")
 _T = [1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 0.8, 0, 0, 0, 1]  # looking down from 0.8 m
 
 
@@ -167,7 +165,6 @@ def _sources() -> dict:
     }
 
 
-@needs_captures
 def test_capture_keys_become_roles_paths_and_cache_keyed_settings(tmp_path):
     _capture_tree(tmp_path)
     spec = read_catalog(_write(tmp_path, {"sources": _sources()}))
@@ -200,7 +197,6 @@ def test_capture_keys_become_roles_paths_and_cache_keyed_settings(tmp_path):
     assert rows[0]["roles"] == ["color", "depth", "masks"] and '"polygon"' in rows[0]["workspace"]
 
 
-@needs_captures
 def test_the_frames_adapter_reads_every_role(tmp_path):
     _capture_tree(tmp_path)
     spec = read_catalog(_write(tmp_path, {"sources": _sources()}))
@@ -244,7 +240,6 @@ def test_the_frames_adapter_reads_every_role(tmp_path):
     (("bins", "depth", "bins/depth_?.npy"),
      "{match} needs the depth glob's file name to hold exactly one '*'"),
 ])
-@needs_captures
 def test_capture_source_problems_say_what_to_do(tmp_path, change, expect):
     _capture_tree(tmp_path)
     sources = _sources()
@@ -270,7 +265,6 @@ def test_every_problem_of_a_capture_source_is_reported(tmp_path):
         assert expect in problems, problems
 
 
-@needs_captures
 def test_cli_catalog_validate_accepts_the_capture_keys(tmp_path):
     _capture_tree(tmp_path)
     cat = _write(tmp_path, {"sources": _sources()})
@@ -286,7 +280,6 @@ def test_cli_catalog_validate_accepts_the_capture_keys(tmp_path):
     assert p.returncode == 2 and "workspace.box needs cam_to_base" in p.stdout, p.stdout
 
 
-@needs_captures
 def test_npy_takes_only_K_from_a_camera_file(tmp_path):
     _capture_tree(tmp_path)
     (tmp_path / "bins" / "CAMERA.json").write_text(
