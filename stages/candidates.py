@@ -692,7 +692,8 @@ def _segments(frame: Frame, depth: np.ndarray, fg: np.ndarray, p: "CandidatePara
     long_ = (extent > p.max_instance_extent_m) | (in_long & (minor < p.thin_structure_m))
     if height is not None:  # a wall (piece): thin, elongated and tall, unlike a lying object
         top = np.zeros(n + 1)
-        np.maximum.at(top, ll, np.where(np.isfinite(height[vv, uu]), height[vv, uu], 0.0))
+        top[1:] = ndimage.maximum(np.where(np.isfinite(height), height, 0.0), labels=lab,
+                                  index=np.arange(1, n + 1))
         long_ |= ((minor < p.thin_structure_m) & (extent > 3.0 * minor)
                   & (top > p.wall_height_m))
     off = border & (extent > p.border_extent_m)
