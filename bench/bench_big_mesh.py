@@ -27,7 +27,7 @@ def _child(path: str) -> None:
     import resource
 
     from graspforge.stages import BadInput
-    from graspforge.stages.objects import prepare_object
+    from graspforge.stages.mesh.objects import prepare_object
 
     data = Path(path).read_bytes()
     t0 = time.perf_counter()

@@ -14,7 +14,7 @@ import os
 import time
 
 import numpy as np
-from graspforge.stages import statistics as st
+from graspforge.stages.models import statistics as st
 from sklearn import metrics as skm
 
 

@@ -1,4 +1,4 @@
-"""Benchmark of the (conditional) permutation importance of stages/screening.py.
+"""Benchmark of the (conditional) permutation importance of stages/models/stability.py.
 
 Prints figures and ratios; asserts nothing. Pinned to one CPU.
 
@@ -34,8 +34,8 @@ import statistics
 import time
 
 import numpy as np
-from graspforge.stages.forest import ForestParams, fit_forest, predict_proba_fast
-from graspforge.stages.screening import (
+from graspforge.stages.models.balanced_forest import ForestParams, fit_forest, predict_proba_fast
+from graspforge.stages.models.stability import (
     conditional_permutation_importance,
     correlation_groups,
     group_strata,
@@ -130,7 +130,7 @@ def main():
     ap.add_argument("--no-kernel", action="store_true",
                     help="numpy predictor (GRASPFORGE_NO_KERNEL=1) for every method")
     a = ap.parse_args()
-    from graspforge.stages import _kernel
+    from graspforge.stages.models import forest_kernel as _kernel
 
     if a.no_kernel:
         os.environ[_kernel.ENV_DISABLE] = "1"

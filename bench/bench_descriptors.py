@@ -22,9 +22,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from graspforge.schemas.descriptors import GROUPS, REGISTRY  # noqa: E402
-from graspforge.stages.candidates import CandidateParams, generate_candidates  # noqa: E402
-from graspforge.stages.descriptors import DescriptorParams, compute_descriptors  # noqa: E402
-from graspforge.stages.replicas import ReplicaParams, compute_replicas  # noqa: E402
+from graspforge.stages.scene.candidates import CandidateParams, generate_candidates  # noqa: E402
+from graspforge.stages.scene.descriptors import DescriptorParams, compute_descriptors  # noqa: E402
+from graspforge.stages.scene.replicas import ReplicaParams, compute_replicas  # noqa: E402
 from tests._synthetic import intrinsics, scene_frame, top_down  # noqa: E402
 
 

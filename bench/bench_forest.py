@@ -1,4 +1,4 @@
-"""Benchmark of the balanced forest (stages/forest.py): fit throughput and prediction latency.
+"""Benchmark of the balanced forest (stages/models/balanced_forest.py): fit throughput and prediction latency.
 
 Prints figures and ratios; asserts nothing.
 
@@ -27,8 +27,8 @@ import statistics
 import time
 
 import numpy as np
-from graspforge.stages import _kernel
-from graspforge.stages.forest import (
+from graspforge.stages.models import forest_kernel as _kernel
+from graspforge.stages.models.balanced_forest import (
     ForestParams,
     fit_forest,
     predict_one_fast,

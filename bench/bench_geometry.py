@@ -10,12 +10,12 @@ from pathlib import Path
 
 import numpy as np
 
-from graspforge.stages import _collision
-from graspforge.stages._geometry import intersector
-from graspforge.stages.grasps import GraspParams, sample_grasps
-from graspforge.stages.objects import prepare_object
-from graspforge.stages.patches import extract_patches
-from graspforge.stages.robustness import RobustnessParams, label_robustness
+from graspforge.stages.common import collision as _collision
+from graspforge.stages.common.geometry import intersector
+from graspforge.stages.mesh.grasps import GraspParams, sample_grasps
+from graspforge.stages.mesh.objects import prepare_object
+from graspforge.stages.mesh.patches import extract_patches
+from graspforge.stages.mesh.robustness import RobustnessParams, label_robustness
 
 YCB = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "meshes" / "ycb"
 NAMES = sys.argv[1:] or ["006_mustard_bottle", "003_cracker_box", "011_banana", "025_mug",
@@ -48,7 +48,7 @@ class _Timed(_collision.Collider):
 
 
 def main() -> None:
-    import graspforge.stages.grasps as gmod
+    import graspforge.stages.mesh.grasps as gmod
     # labels/s: one label = one grasp's PFC from N = 100 samples (not samples/s)
     print(f"{'object':22s} faces  grasps  sample_s  fcl_s(build)  robust_s  labels/s  patches_s")
     for name in NAMES:

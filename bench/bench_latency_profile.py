@@ -29,9 +29,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from graspforge.pipeline.store import Store  # noqa: E402
-from graspforge.stages.descriptors import DescriptorParams, compute_descriptors  # noqa: E402
-from graspforge.stages.forest import predict_proba_fast  # noqa: E402
-from graspforge.stages.frame import frame_from_record  # noqa: E402
+from graspforge.stages.scene.descriptors import DescriptorParams, compute_descriptors  # noqa: E402
+from graspforge.stages.models.balanced_forest import predict_proba_fast  # noqa: E402
+from graspforge.stages.scene.rgbd import frame_from_record  # noqa: E402
 
 
 def main() -> None:
@@ -61,13 +61,13 @@ def main() -> None:
     own: dict[str, list[float]] = {}
     prep: dict[str, list[float]] = {}
     scene_all, scene_sub = [], []
-    from graspforge.stages.descriptors import GROUP_PREPS
+    from graspforge.stages.scene.descriptors import GROUP_PREPS
 
     sub = args.groups.split(",") if args.groups else None
     kernel_s, numpy_s, per_frame = [], [], []
     names = list(model.feature_names)
     os.environ.pop("GRASPFORGE_NO_KERNEL", None)
-    from graspforge.stages import _forest_arrays as fa
+    from graspforge.stages.models import forest_arrays as fa
 
     for rec in rendered:
         fid = rec["frame_id"]

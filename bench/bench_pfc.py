@@ -33,13 +33,13 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-from graspforge.stages import _forest_arrays as _fa
-from graspforge.stages.forest import predict_one_fast, predict_proba_fast
-from graspforge.stages.grasps import GraspParams, sample_grasps
-from graspforge.stages.objects import prepare_object
-from graspforge.stages.patch_pairs import join_patch_pairs
-from graspforge.stages.patches import extract_patches
-from graspforge.stages.pfc_model import (
+from graspforge.stages.models import forest_arrays as _fa
+from graspforge.stages.models.balanced_forest import predict_one_fast, predict_proba_fast
+from graspforge.stages.mesh.grasps import GraspParams, sample_grasps
+from graspforge.stages.mesh.objects import prepare_object
+from graspforge.stages.mesh.patch_pairs import join_patch_pairs
+from graspforge.stages.mesh.patches import extract_patches
+from graspforge.stages.models.pfc_model import (
     RegressionForestParams,
     fit_antipodality_line,
     fit_regression_tree_sklearn,
@@ -49,7 +49,7 @@ from graspforge.stages.pfc_model import (
     predict_reference,
     regression_forest,
 )
-from graspforge.stages.robustness import RobustnessParams, label_robustness
+from graspforge.stages.mesh.robustness import RobustnessParams, label_robustness
 
 YCB = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "meshes" / "ycb"
 NAMES = ["006_mustard_bottle", "003_cracker_box", "011_banana", "048_hammer",

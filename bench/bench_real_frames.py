@@ -28,9 +28,9 @@ import numpy as np
 from PIL import Image
 from scipy import ndimage
 
-from graspforge.stages.candidates import CandidateParams, generate_candidates
-from graspforge.stages.captures import CaptureSpec, load_frame, parse_camera_json
-from graspforge.stages.support import SupportParams, frame_with_support
+from graspforge.stages.scene.candidates import CandidateParams, generate_candidates
+from graspforge.stages.scene.captures import CaptureSpec, load_frame, parse_camera_json
+from graspforge.stages.scene.support import SupportParams, frame_with_support
 
 CAPS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "captures"
 
@@ -67,7 +67,7 @@ def _before(files, spec, name):
     """The previous rule exactly: load (the loader fits the dominant plane as the table), the
     foreground above it as one mask label, raw depth, no workspace but the metric box, rank
     order (the masked path of today's code is the previous algorithm)."""
-    from graspforge.stages.render import backproject
+    from graspforge.stages.scene.render import backproject
 
     t0 = time.perf_counter()
     frame = load_frame(files, frame_id=name, spec=spec, rng=np.random.default_rng(0))
@@ -132,8 +132,8 @@ RENDERED = {
 def rendered(seeds: int) -> None:
     """Rendered scenes through the real-frame logic (``use_masks=False``): share of candidate
     centres on an object's ground-truth mask, and of the placed objects that get a candidate."""
-    from graspforge.stages.objects import prepare_object
-    from graspforge.stages.render import RenderParams, render_scene
+    from graspforge.stages.mesh.objects import prepare_object
+    from graspforge.stages.scene.render import RenderParams, render_scene
 
     ycb = CAPS.parent / "meshes" / "ycb"
     names = ["005_tomato_soup_can", "006_mustard_bottle", "011_banana", "055_baseball",

@@ -31,12 +31,12 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from graspforge.stages._geometry import center_of_mass, intersector
-from graspforge.stages._tables import column_vec3
-from graspforge.stages.grasps import GraspParams, sample_grasps
-from graspforge.stages.objects import prepare_object
-from graspforge.stages.patches import extract_patches
-from graspforge.stages.robustness import (PROFILES, RobustnessParams, draw_perturbations,
+from graspforge.stages.common.geometry import center_of_mass, intersector
+from graspforge.stages.common.tables import column_vec3
+from graspforge.stages.mesh.grasps import GraspParams, sample_grasps
+from graspforge.stages.mesh.objects import prepare_object
+from graspforge.stages.mesh.patches import extract_patches
+from graspforge.stages.mesh.robustness import (PROFILES, RobustnessParams, draw_perturbations,
                                           grasp_keys, label_robustness)
 
 YCB = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "meshes" / "ycb"
@@ -132,7 +132,7 @@ def _ref_label(mesh, grasps, base, prof):
 
 def _vec_per_sample(mesh, grasps, base, prof):
     """The vectorised path's per-sample FC (public pieces of the same model)."""
-    from graspforge.stages.robustness import force_closure, perturb_lines
+    from graspforge.stages.mesh.robustness import force_closure, perturb_lines
     pert = draw_perturbations(grasp_keys(grasps.column("grasp_id").to_numpy(), base), prof)
     com, _ = center_of_mass(mesh)
     pc, pv = perturb_lines(column_vec3(grasps, "center"), column_vec3(grasps, "axis"), pert, com)

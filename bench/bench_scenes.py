@@ -22,10 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-from graspforge.stages.captures import (CaptureSpec, estimate_table_frame, load_npz_frame,
+from graspforge.stages.scene.captures import (CaptureSpec, estimate_table_frame, load_npz_frame,
                                         load_png_frame, parse_camera_json)
-from graspforge.stages.objects import prepare_object
-from graspforge.stages.render import RenderParams, choose_objects, render_scene, stable_poses
+from graspforge.stages.mesh.objects import prepare_object
+from graspforge.stages.scene.render import RenderParams, choose_objects, render_scene, stable_poses
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 YCB = DATA / "meshes" / "ycb"

@@ -9,7 +9,7 @@ are the stage's compute, not its reads). Three ``map``s are timed, median over `
 rounds, each round running every mode once in turn (serial, 1 worker, 2 workers; both clusters
 stay up) so a change of a shared machine's load hits all modes alike:
 
-- ``serial``: :func:`graspforge.stages.scene_forest.serial_map` (the in-process baseline);
+- ``serial``: :func:`graspforge.stages.models.forest.serial_map` (the in-process baseline);
 - ``1 worker`` / ``2 workers``: :func:`graspforge.pipeline.dataset_stages.dask_map` on a
   ``LocalCluster(n_workers=N, threads_per_worker=1, processes=True)`` (cluster start and a
   worker warm-up import are timed apart, not in the stage time).
@@ -43,8 +43,9 @@ TABLES = ("feature_selection", "subset_curve")
 
 def _warm():
     """Import the selection stack in a worker (so the first task pays no import time)."""
-    import graspforge.stages.selection  # noqa: F401
-    from graspforge.stages import _forest_arrays, forest  # noqa: F401
+    import graspforge.stages.models.screening  # noqa: F401
+    from graspforge.stages import forest  # noqa: F401
+    from graspforge.stages.models import forest_arrays as _forest_arrays
 
     return os.getpid()
 
@@ -59,8 +60,8 @@ def main() -> int:
     from graspforge.pipeline.dataset_stages import DatasetContext, _screening, dask_map
     from graspforge.pipeline.seeds import unit_seed_sequence
     from graspforge.pipeline.store import Store
-    from graspforge.stages.scene_forest import feature_matrix, serial_map
-    from graspforge.stages.selection import ScreeningParams
+    from graspforge.stages.models.forest import feature_matrix, serial_map
+    from graspforge.stages.models.screening import ScreeningParams
 
     store = Store(args.store)
     cur = store.current()

@@ -191,7 +191,7 @@ class FrameEntry:
         Every file the frame reads (all of them enter its fingerprint), absolute and relative to
         the root, in the order of ``roles``.
     capture : tuple of (str, value)
-        The :class:`graspforge.stages.captures.CaptureSpec` fields declared by the catalog
+        The :class:`graspforge.stages.scene.captures.CaptureSpec` fields declared by the catalog
         (``workspace`` and ``masks`` included, so they enter the cache key).
     roles : tuple of str
         The role of each path: ``("npz",)`` or ``("color", "depth")``, then
@@ -528,7 +528,7 @@ def _capture_source(name: str, cfg: dict, spec: CatalogSpec, allow_outside: bool
         cp = _resolve(spec.root, str(cfg["camera"]), spec.root, allow_outside, where, problems)
         if cp is not None:
             try:
-                from graspforge.stages.captures import parse_camera_json
+                from graspforge.stages.scene.captures import parse_camera_json
 
                 K, units = parse_camera_json(json.loads(cp.read_text()))
                 capture["K"] = tuple(float(x) for x in np.asarray(K, dtype=float).reshape(9))
@@ -618,7 +618,7 @@ def _capture_source(name: str, cfg: dict, spec: CatalogSpec, allow_outside: bool
     if len(problems) > n_before or pattern is None:
         return
     try:
-        from graspforge.stages.captures import CaptureSpec
+        from graspforge.stages.scene.captures import CaptureSpec
 
         CaptureSpec(**capture)
     except ValueError as exc:  # a combination the loader would refuse
@@ -787,7 +787,7 @@ def _parse(path: Path) -> CatalogSpec:
             if missing:
                 problems.append(Problem(f"sources.{sc.name}", f"objects not in {sc.meshes}: {', '.join(missing)}"))
             try:
-                from graspforge.stages.render import RenderParams
+                from graspforge.stages.scene.render import RenderParams
 
                 RenderParams(**dict(sc.render))
             except (TypeError, ValueError) as exc:

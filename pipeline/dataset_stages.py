@@ -28,7 +28,7 @@ import numpy as np
 import pyarrow as pa
 
 from graspforge import schemas
-from graspforge.stages.errors import BadInput
+from graspforge.stages.common.errors import BadInput
 
 from .hashing import canonical_json, digest
 from .seeds import unit_seed_sequence
@@ -104,7 +104,7 @@ class DatasetStage:
 
 
 def _pfc_forest(ctx: DatasetContext) -> DatasetOutput:
-    from graspforge.stages.pfc_forest import pfc_forest
+    from graspforge.stages.models.pfc_forest import pfc_forest
 
     res = pfc_forest(ctx.read("patch_pairs"), params=ctx.params, seed=ctx.seed, map=ctx.map)
     info = dict(res.info)
@@ -129,9 +129,9 @@ def _scene_inputs(ctx: DatasetContext):
 
 def _screening(ctx: DatasetContext) -> DatasetOutput:
     from graspforge.schemas.descriptors import REGISTRY
-    from graspforge.stages.scene_forest import feature_matrix, hard_negatives
-    from graspforge.stages.selection import ranked_selection, select_features, variant_params
-    from graspforge.stages.splits import group_folds
+    from graspforge.stages.models.forest import feature_matrix, hard_negatives
+    from graspforge.stages.models.screening import ranked_selection, select_features, variant_params
+    from graspforge.stages.models.splits import group_folds
 
     descriptors, labels, replicas = _scene_inputs(ctx)
     data = feature_matrix(descriptors, labels)
@@ -222,8 +222,8 @@ def _ranked_provenance(top, fold, variant, names, families, k_star) -> pa.Table:
 
 
 def _forest(ctx: DatasetContext) -> DatasetOutput:
-    from graspforge.stages.forest import predict_proba_fast, save_forest
-    from graspforge.stages.scene_forest import _filled, feature_matrix, scene_forest
+    from graspforge.stages.models.balanced_forest import predict_proba_fast, save_forest
+    from graspforge.stages.models.forest import _filled, feature_matrix, scene_forest
 
     descriptors, labels, replicas = _scene_inputs(ctx)
     selection = sets = None
@@ -265,7 +265,7 @@ def _forest(ctx: DatasetContext) -> DatasetOutput:
 
 
 def _evaluation(ctx: DatasetContext) -> DatasetOutput:
-    from graspforge.stages.evaluation import evaluate_pfc, evaluate_scene
+    from graspforge.stages.models.evaluation import evaluate_pfc, evaluate_scene
 
     metrics, comparisons, acceptance = [], [], []
     if ctx.has("scene_predictions"):
@@ -288,10 +288,10 @@ def _evaluation(ctx: DatasetContext) -> DatasetOutput:
 
 
 def _make() -> dict[str, DatasetStage]:
-    from graspforge.stages.evaluation import EvaluationParams
-    from graspforge.stages.pfc_forest import PfcForestParams
-    from graspforge.stages.scene_forest import SceneForestParams
-    from graspforge.stages.selection import ScreeningParams
+    from graspforge.stages.models.evaluation import EvaluationParams
+    from graspforge.stages.models.pfc_forest import PfcForestParams
+    from graspforge.stages.models.forest import SceneForestParams
+    from graspforge.stages.models.screening import ScreeningParams
 
     table = [
         DatasetStage("pfc_forest", _pfc_forest, ("patch_pairs",), (), ("pfc_predictions",),

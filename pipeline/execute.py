@@ -45,7 +45,7 @@ _FRAMES = _LRU(8)
 
 
 def _mesh(store: Store, key: str):
-    from graspforge.stages.objects import mesh_from_arrays
+    from graspforge.stages.mesh.objects import mesh_from_arrays
 
     def make():
         a = store.read_unit_arrays("objects", key)
@@ -55,7 +55,7 @@ def _mesh(store: Store, key: str):
 
 
 def _frame(store: Store, key: str):
-    from graspforge.stages.frame import frame_from_record
+    from graspforge.stages.scene.rgbd import frame_from_record
 
     return _FRAMES.get(key, lambda: frame_from_record(store.read_unit_table("frames", key).to_pylist()[0],
                                                       store.read_unit_arrays("frames", key)))

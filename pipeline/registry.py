@@ -74,7 +74,7 @@ class UnitContext:
             if self.load_mesh is not None:
                 self._mesh = self.load_mesh()
             else:
-                from graspforge.stages.objects import mesh_from_arrays
+                from graspforge.stages.mesh.objects import mesh_from_arrays
 
                 a = self.load_arrays("objects")
                 self._mesh = mesh_from_arrays(a["vertices"], a["faces"])
@@ -83,7 +83,7 @@ class UnitContext:
     def frame(self):
         if self.load_frame is not None:
             return self.load_frame()
-        from graspforge.stages.frame import frame_from_record
+        from graspforge.stages.scene.rgbd import frame_from_record
 
         return frame_from_record(self.load_table("frames").to_pylist()[0], self.load_arrays("frames"))
 
@@ -161,7 +161,7 @@ class Stage:
 # -- mesh-half adapters ---------------------------------------------------------------------
 def _objects(ctx: UnitContext) -> UnitOutput:
     from graspforge.stages import BadInput
-    from graspforge.stages.objects import mesh_arrays, prepare_object
+    from graspforge.stages.mesh.objects import mesh_arrays, prepare_object
 
     e = ctx.entry
     try:
@@ -182,7 +182,7 @@ def _objects(ctx: UnitContext) -> UnitOutput:
 
 
 def _grasps(ctx: UnitContext) -> UnitOutput:
-    from graspforge.stages.grasps import grasps_from_user, sample_grasps
+    from graspforge.stages.mesh.grasps import grasps_from_user, sample_grasps
 
     mesh, e = ctx.mesh(), ctx.entry
     parts = []
@@ -195,22 +195,22 @@ def _grasps(ctx: UnitContext) -> UnitOutput:
 
 
 def _robustness(ctx: UnitContext) -> UnitOutput:
-    from graspforge.stages.robustness import label_robustness
+    from graspforge.stages.mesh.robustness import label_robustness
 
     return UnitOutput(table=label_robustness(ctx.mesh(), ctx.load_table("grasps"),
                                              params=ctx.params, rng=ctx.rng))
 
 
 def _patches(ctx: UnitContext) -> UnitOutput:
-    from graspforge.stages.patches import extract_patches
+    from graspforge.stages.mesh.patches import extract_patches
 
     p = extract_patches(ctx.mesh(), ctx.load_table("grasps"), params=ctx.params)
     return UnitOutput(arrays={"grasp_id": p.grasp_id, "depth": p.depth, "mask": p.mask})
 
 
 def _patch_pairs(ctx: UnitContext) -> UnitOutput:
-    from graspforge.stages.patch_pairs import join_patch_pairs
-    from graspforge.stages.patches import PatchArrays
+    from graspforge.stages.mesh.patch_pairs import join_patch_pairs
+    from graspforge.stages.mesh.patches import PatchArrays
 
     a = ctx.load_arrays("patches")
     obj_row = ctx.load_table("objects").to_pylist()[0]
@@ -222,7 +222,7 @@ def _patch_pairs(ctx: UnitContext) -> UnitOutput:
 
 # -- scene-half adapters --------------------------------------------------------------------
 def _poses(ctx: UnitContext) -> UnitOutput:
-    from graspforge.stages.render import stable_poses
+    from graspforge.stages.scene.render import stable_poses
 
     rots, probs, hull = stable_poses(ctx.mesh(), ctx.params)
     oid = ctx.entry.entry_id
@@ -242,12 +242,12 @@ def _read(path: str, rel: str) -> bytes:
 
 
 def _frames(ctx: UnitContext) -> UnitOutput:
-    from graspforge.stages.frame import frame_record
+    from graspforge.stages.scene.rgbd import frame_record
 
     e = ctx.entry
     if e.kind == "rendered":
         from graspforge.stages import BadInput
-        from graspforge.stages.render import RenderParams, render_scene
+        from graspforge.stages.scene.render import RenderParams, render_scene
 
         meshes = ctx.scene_meshes()
         if not meshes:
@@ -255,7 +255,7 @@ def _frames(ctx: UnitContext) -> UnitOutput:
         frame = render_scene(meshes, scene_id=e.entry_id, params=RenderParams(**dict(e.render)),
                              rng=ctx.rng, poses=ctx.scene_poses())
     else:
-        from graspforge.stages.captures import CaptureSpec, load_frame
+        from graspforge.stages.scene.captures import CaptureSpec, load_frame
 
         spec = CaptureSpec(**dict(e.capture))
         files = {role: _read(path, rel) for role, path, rel in zip(e.roles, e.paths, e.rel_paths)}
@@ -266,7 +266,7 @@ def _frames(ctx: UnitContext) -> UnitOutput:
 
 
 def _with_support(frame, ctx: UnitContext):
-    from graspforge.stages.support import frame_with_support
+    from graspforge.stages.scene.support import frame_with_support
 
     # a stream of its own: the render's and the loader's draws stay what they were
     rng = np.random.Generator(np.random.PCG64(ctx.rng.bit_generator.seed_seq.spawn(1)[0]))
@@ -274,7 +274,7 @@ def _with_support(frame, ctx: UnitContext):
 
 
 def _candidates(ctx: UnitContext) -> UnitOutput:
-    from graspforge.stages.candidates import generate_candidates
+    from graspforge.stages.scene.candidates import generate_candidates
 
     stats: dict = {}
     table = generate_candidates(ctx.frame(), params=ctx.params, rng=ctx.rng, stats=stats)
@@ -283,7 +283,7 @@ def _candidates(ctx: UnitContext) -> UnitOutput:
 
 
 def _descriptors(ctx: UnitContext) -> UnitOutput:
-    from graspforge.stages.descriptors import compute_descriptors, descriptor_table
+    from graspforge.stages.scene.descriptors import compute_descriptors, descriptor_table
 
     cands = ctx.load_table("candidates")
     res = compute_descriptors(ctx.frame(), cands, params=ctx.params, gripper=ctx.gripper)
@@ -293,7 +293,7 @@ def _descriptors(ctx: UnitContext) -> UnitOutput:
 
 
 def _replicas(ctx: UnitContext) -> UnitOutput:
-    from graspforge.stages.replicas import compute_replicas
+    from graspforge.stages.scene.replicas import compute_replicas
 
     cands = ctx.load_table("candidates")
     values, table = compute_replicas(ctx.frame(), cands, params=ctx.params,
@@ -304,7 +304,7 @@ def _replicas(ctx: UnitContext) -> UnitOutput:
 
 
 def _frame_diagnostics(ctx: UnitContext) -> UnitOutput:
-    from graspforge.stages.diagnostics import diagnose_frame
+    from graspforge.stages.scene.frame_diagnostics import diagnose_frame
 
     e = ctx.entry
     return UnitOutput(table=diagnose_frame(ctx.frame(), ctx.load_table("candidates"),
@@ -315,25 +315,25 @@ def _frame_diagnostics(ctx: UnitContext) -> UnitOutput:
 
 
 def _candidate_labels(ctx: UnitContext) -> UnitOutput:
-    from graspforge.stages.candidate_labels import label_candidates
+    from graspforge.stages.scene.candidate_labels import label_candidates
 
     return UnitOutput(table=label_candidates(ctx.frame(), ctx.load_table("candidates"),
                                              ctx.scene_meshes(), params=ctx.params, rng=ctx.rng))
 
 
 def _params_types() -> dict[str, type]:
-    from graspforge.stages.grasps import GraspParams
-    from graspforge.stages.objects import ObjectParams
-    from graspforge.stages.patches import PatchParams
-    from graspforge.stages.robustness import RobustnessParams
+    from graspforge.stages.mesh.grasps import GraspParams
+    from graspforge.stages.mesh.objects import ObjectParams
+    from graspforge.stages.mesh.patches import PatchParams
+    from graspforge.stages.mesh.robustness import RobustnessParams
 
-    from graspforge.stages.candidate_labels import LabelParams
-    from graspforge.stages.candidates import CandidateParams
-    from graspforge.stages.descriptors import DescriptorParams
-    from graspforge.stages.diagnostics import DiagnosticsParams
-    from graspforge.stages.render import PoseParams
-    from graspforge.stages.replicas import ReplicaParams
-    from graspforge.stages.support import SupportParams
+    from graspforge.stages.scene.candidate_labels import LabelParams
+    from graspforge.stages.scene.candidates import CandidateParams
+    from graspforge.stages.scene.descriptors import DescriptorParams
+    from graspforge.stages.scene.frame_diagnostics import DiagnosticsParams
+    from graspforge.stages.scene.render import PoseParams
+    from graspforge.stages.scene.replicas import ReplicaParams
+    from graspforge.stages.scene.support import SupportParams
 
     return {"objects": ObjectParams, "grasps": GraspParams, "robustness": RobustnessParams,
             "patches": PatchParams, "patch_pairs": PatchParams, "poses": PoseParams, "frames": SupportParams,
@@ -434,6 +434,6 @@ def build_params(stage: Stage, overrides: dict[str, Any], gripper: dict[str, Any
 
 def gripper_spec(mapping: dict[str, Any] | None):
     """The catalog's gripper (or the default Franka Panda hand)."""
-    from graspforge.stages.gripper import FRANKA_PANDA, GripperSpec
+    from graspforge.stages.common.gripper import FRANKA_PANDA, GripperSpec
 
     return FRANKA_PANDA if mapping is None else GripperSpec.from_mapping(mapping)

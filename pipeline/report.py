@@ -23,13 +23,13 @@ Sections (each only when the run has its data; otherwise the page says "not in t
 3. Scene classifier (``scene_predictions``, ``metrics`` path ``"scene"``, ``comparisons``,
    ``acceptance``): metric table with 95 % cluster-bootstrap intervals, ROC and PR curves of all
    models, reliability diagram (``forest_uncalibrated`` vs ``forest``, 10 equal-width bins as in
-   :func:`graspforge.stages.statistics.ece`), coverage and accepted precision against the
+   :func:`graspforge.stages.models.statistics.ece`), coverage and accepted precision against the
    acceptance threshold with the acceptance table's Wilson intervals, paired comparisons.
 4. Latency per scene: ECDF of ``features_s + forest_s`` from ``manifest["latency"]["scene_seconds"]``
    with p50/p90/p99.
 5. Robustness per perturbation condition: ``metrics`` rows of the calibrated forest
    (``params.evaluation.replica_model``, default ``"forest"``) with ``condition != "clean"``, from
-   path ``"scene_replicas"`` (what stages/evaluation.py writes) or else path ``"scene"``; the clean
+   path ``"scene_replicas"`` (what stages/models/evaluation.py writes) or else path ``"scene"``; the clean
    row is shown beside them as the reference.
 6. Patch-pair regression (``pfc_predictions``, ``metrics`` path ``"pfc"``): MAE and weighted AUC
    per model next to the figures of papers/003, residuals of the forest, prediction timing.

@@ -191,7 +191,7 @@ def _warm_up() -> None:
     import fcl
     import trimesh
 
-    from graspforge.stages._geometry import cast_first, intersector
+    from graspforge.stages.common.geometry import cast_first, intersector
 
     from .registry import stages
 
@@ -200,7 +200,7 @@ def _warm_up() -> None:
     box = trimesh.creation.box(extents=(0.05, 0.05, 0.05))
     cast_first(intersector(box), [[0.0, 0.0, -1.0]], [[0.0, 0.0, 1.0]])
     # an open box through the objects stage: repair, hole filling and body counting import lazily
-    from graspforge.stages.objects import ObjectParams, prepare_object
+    from graspforge.stages.mesh.objects import ObjectParams, prepare_object
 
     open_box = trimesh.Trimesh(box.vertices, box.faces[:-1], process=False)
     data = trimesh.exchange.obj.export_obj(open_box).encode()
@@ -655,7 +655,7 @@ def _latency_notes(plan: Plan, store: Store, ds_stats: dict[str, dict]) -> dict[
             m = markers.get(f, {})
             row = {"features_s": float(m.get("seconds", float("nan"))), "forest_s": float(s)}
             if groups is not None and m.get("own_seconds") and m.get("prep_seconds"):
-                from graspforge.stages.descriptors import GROUP_PREPS
+                from graspforge.stages.scene.descriptors import GROUP_PREPS
 
                 preps = {q for g in groups for q in GROUP_PREPS[g]}
                 row["features_selected_s"] = float(sum(m["own_seconds"][g] for g in groups)

@@ -177,7 +177,7 @@ def _build() -> tuple[Descriptor, ...]:
 
 
 #: Every descriptor, one entry per output column, in column order (computed by
-#: graspforge.stages.descriptors).
+#: graspforge.stages.scene.descriptors).
 REGISTRY: tuple[Descriptor, ...] = _build()
 
 

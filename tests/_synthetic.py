@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-from graspforge.stages.frame import Frame, Layout
+from graspforge.stages.scene.rgbd import Frame, Layout
 
 __all__ = ["intrinsics", "top_down", "rays", "plane_depth", "sphere_depth", "scene_frame"]
 

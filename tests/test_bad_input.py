@@ -19,7 +19,7 @@ from graspforge.pipeline.cli import main as cli_main
 from graspforge.pipeline.runner import RunOptions, run_pipeline
 from graspforge.pipeline.store import Store
 from graspforge.stages import BadInput
-from graspforge.stages.objects import ObjectParams, prepare_object
+from graspforge.stages.mesh.objects import ObjectParams, prepare_object
 
 from tests._synthetic import binary_stl as _binary_stl, tiled_spheres as _tiled_spheres
 from tests.helpers import SHARED, ycb

@@ -1,13 +1,13 @@
 """Baseline classifiers (METHODS E): separation, determinism, training-only imputation."""
 import numpy as np
 import pytest
-from graspforge.stages.baselines import (
+from graspforge.stages.models.baselines import (
     BASELINES,
     BaselineParams,
     fit_predict,
     impute_median,
 )
-from graspforge.stages.errors import BadInput
+from graspforge.stages.common.errors import BadInput
 from sklearn.metrics import roc_auc_score
 
 SMALL = BaselineParams(xgb_n_estimators=50, rf_n_estimators=40)

@@ -8,11 +8,11 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from graspforge.schemas import CANDIDATE_LABELS, CANDIDATES
-from graspforge.stages.candidate_labels import LabelParams, label_candidates
-from graspforge.stages.errors import BadInput
-from graspforge.stages.frame import Frame, Layout, SceneObject
-from graspforge.stages.render import RenderParams, render_scene
-from graspforge.stages.robustness import RobustnessParams, label_robustness
+from graspforge.stages.scene.candidate_labels import LabelParams, label_candidates
+from graspforge.stages.common.errors import BadInput
+from graspforge.stages.scene.rgbd import Frame, Layout, SceneObject
+from graspforge.stages.scene.render import RenderParams, render_scene
+from graspforge.stages.mesh.robustness import RobustnessParams, label_robustness
 
 LAYOUT = Layout(table_z=0.0, bin_center=np.array([0.5, 0.0]), bin_inner=np.array([0.3, 0.4]),
                 bin_height=0.12, bin_wall=0.01)

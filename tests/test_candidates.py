@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from graspforge.schemas import CANDIDATES
-from graspforge.stages._random import hash_ids
-from graspforge.stages._tables import column_vec3
-from graspforge.stages.candidates import CandidateParams, generate_candidates, make_candidates
+from graspforge.stages.common.randomness import hash_ids
+from graspforge.stages.common.tables import column_vec3
+from graspforge.stages.scene.candidates import CandidateParams, generate_candidates, make_candidates
 
 from ._synthetic import scene_frame, top_down
 

@@ -10,7 +10,7 @@ import pytest
 from PIL import Image
 
 from graspforge.stages import BadInput
-from graspforge.stages.captures import (
+from graspforge.stages.scene.captures import (
     CaptureSpec,
     estimate_table_frame,
     fit_plane,
@@ -18,7 +18,7 @@ from graspforge.stages.captures import (
     load_png_frame,
     parse_camera_json,
 )
-from graspforge.stages.render import backproject
+from graspforge.stages.scene.render import backproject
 
 from tests.helpers import SHARED
 
@@ -320,7 +320,7 @@ def test_spec_rejects_unknown_format_or_convention():
 # --------------------------------------------------------------------------- load_frame: npy,
 # resampled colour, workspaces, object masks (GraspNet and RealSense frames, files in tmp_path)
 
-from graspforge.stages.captures import (  # noqa: E402
+from graspforge.stages.scene.captures import (  # noqa: E402
     box_px_mask,
     load_frame,
     load_npy_frame,

@@ -13,9 +13,9 @@ from graspforge.pipeline.catalog import Catalog
 from graspforge.pipeline.runner import RunOptions, run_pipeline
 from graspforge.pipeline.store import Store
 from graspforge.schemas.descriptors import REGISTRY
-from graspforge.stages.forest import predict_proba_fast
-from graspforge.stages.pfc_forest import PfcForestParams, pfc_forest
-from graspforge.stages.scene_forest import SceneForestParams, _filled, feature_matrix, scene_forest, serial_map
+from graspforge.stages.models.balanced_forest import predict_proba_fast
+from graspforge.stages.models.pfc_forest import PfcForestParams, pfc_forest
+from graspforge.stages.models.forest import SceneForestParams, _filled, feature_matrix, scene_forest, serial_map
 from tests.helpers import dataset_files, ycb
 
 OBJECTS = ["011_banana", "055_baseball", "061_foam_brick", "005_tomato_soup_can"]
@@ -212,8 +212,8 @@ def test_screening_of_a_fold_never_sees_its_held_out_scenes(run2):
     """Scramble the descriptors of one outer fold's test scenes: that fold's selection (and its
     provenance numbers) must not move; the frozen set, screened on all rows, may."""
     from graspforge.pipeline.dataset_stages import DatasetContext, _screening
-    from graspforge.stages.selection import ScreeningParams
-    from graspforge.stages.splits import group_folds
+    from graspforge.stages.models.screening import ScreeningParams
+    from graspforge.stages.models.splits import group_folds
 
     _, store_root, _ = run2
     store = Store(store_root)

@@ -8,11 +8,11 @@ import pytest
 
 from graspforge import schemas
 from graspforge.schemas.descriptors import GROUPS, RADII_PX, REGISTRY, by_group, names
-from graspforge.stages.candidates import make_candidates
-from graspforge.stages.descriptors import (DescriptorParams, compute_descriptors,
+from graspforge.stages.scene.candidates import make_candidates
+from graspforge.stages.scene.descriptors import (DescriptorParams, compute_descriptors,
                                            descriptor_table)
-from graspforge.stages.frame import Frame
-from graspforge.stages.gripper import FRANKA_PANDA
+from graspforge.stages.scene.rgbd import Frame
+from graspforge.stages.common.gripper import FRANKA_PANDA
 
 from ._synthetic import intrinsics, plane_depth, scene_frame, sphere_depth, top_down
 

@@ -1,4 +1,4 @@
-"""Tests of the dataset-level evaluation glue (stages/evaluation.py).
+"""Tests of the dataset-level evaluation glue (stages/models/evaluation.py).
 
 The statistics themselves are tested in test_statistics.py; here the expected values come from
 hand computation written out below, scikit-learn, brute force written here (pairwise sums,
@@ -21,8 +21,8 @@ from graspforge.schemas import (
     REPLICA_PREDICTIONS,
     SCENE_PREDICTIONS,
 )
-from graspforge.stages.errors import BadInput
-from graspforge.stages.evaluation import (
+from graspforge.stages.common.errors import BadInput
+from graspforge.stages.models.evaluation import (
     EvaluationParams,
     bootstrap_design,
     evaluate_pfc,

@@ -1,12 +1,12 @@
-"""Balanced, calibrated forest (stages/forest.py): hand-counted leaves and OOB weights, fast vs
+"""Balanced, calibrated forest (stages/models/balanced_forest.py): hand-counted leaves and OOB weights, fast vs
 reference predictor, calibration, bootstrap balance, determinism, artifacts."""
 import hashlib
 import json
 
 import numpy as np
 import pytest
-from graspforge.stages.errors import BadInput
-from graspforge.stages.forest import (
+from graspforge.stages.common.errors import BadInput
+from graspforge.stages.models.balanced_forest import (
     ArtifactChecksumError,
     ForestParams,
     acceptance,
@@ -170,7 +170,7 @@ def test_fast_predictors_equal_reference(depth):
 
 
 def test_batch_result_independent_of_batch_size_and_tree_grouping(monkeypatch):
-    from graspforge.stages import _forest_arrays
+    from graspforge.stages.models import forest_arrays as _forest_arrays
 
     X, y, hard = _random_problem(11, n=600)
     forest = fit_forest(X, y, hard, params=ForestParams(n_trees=12, max_depth=10),

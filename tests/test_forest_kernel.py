@@ -1,4 +1,4 @@
-"""Compiled forest traversal (stages/_forest_kernel.c via stages/_kernel.py): built and loaded,
+"""Compiled forest traversal (stages/_forest_kernel.c via stages/models/forest_kernel.py): built and loaded,
 bit-identical to the numpy traversal and equal to the scikit-learn reference, and the fallback
 to numpy (library missing or stale, GRASPFORGE_NO_KERNEL=1, forests it does not take)."""
 import importlib.machinery
@@ -10,8 +10,9 @@ import threading
 
 import numpy as np
 import pytest
-from graspforge.stages import _forest_arrays, _kernel
-from graspforge.stages._forest_arrays import (
+from graspforge.stages.models import forest_arrays as _forest_arrays
+from graspforge.stages.models import forest_kernel as _kernel
+from graspforge.stages.models.forest_arrays import (
     ForestArrays,
     floor_float32,
     traverse_batch,
@@ -19,7 +20,7 @@ from graspforge.stages._forest_arrays import (
     traverse_one,
     traverse_one_numpy,
 )
-from graspforge.stages.forest import (
+from graspforge.stages.models.balanced_forest import (
     ForestParams,
     fit_forest,
     predict_one_fast,

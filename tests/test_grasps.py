@@ -5,10 +5,10 @@ import pytest
 import trimesh
 
 from graspforge.schemas import GRASPS
-from graspforge.stages._random import hash_ids
-from graspforge.stages._tables import column_vec3
-from graspforge.stages.gripper import FRANKA_PANDA, GripperSpec, gripper_boxes, load_gripper
-from graspforge.stages.grasps import GraspParams, grasps_from_user, sample_grasps
+from graspforge.stages.common.randomness import hash_ids
+from graspforge.stages.common.tables import column_vec3
+from graspforge.stages.common.gripper import FRANKA_PANDA, GripperSpec, gripper_boxes, load_gripper
+from graspforge.stages.mesh.grasps import GraspParams, grasps_from_user, sample_grasps
 
 REPO = __import__("pathlib").Path(__file__).resolve().parents[1]
 
@@ -183,9 +183,9 @@ def test_gripper_boxes_frame_and_spec_file():
 
 def test_user_grasp_without_contact_and_empty_inputs():
     from graspforge.schemas import PATCH_PAIRS, ROBUSTNESS
-    from graspforge.stages.patch_pairs import join_patch_pairs
-    from graspforge.stages.patches import extract_patches
-    from graspforge.stages.robustness import RobustnessParams, label_robustness
+    from graspforge.stages.mesh.patch_pairs import join_patch_pairs
+    from graspforge.stages.mesh.patches import extract_patches
+    from graspforge.stages.mesh.robustness import RobustnessParams, label_robustness
 
     cube = trimesh.creation.box(extents=(0.04, 0.04, 0.04))
     g = _user(cube, [[0, 0.5, 0]], [[1.0, 0, 0]], width=0.03)  # the line misses the cube

@@ -9,7 +9,7 @@ import trimesh
 
 from graspforge.schemas import OBJECTS
 from graspforge.stages import BadInput
-from graspforge.stages.objects import ObjectParams, mesh_arrays, mesh_from_arrays, prepare_object
+from graspforge.stages.mesh.objects import ObjectParams, mesh_arrays, mesh_from_arrays, prepare_object
 
 from tests.helpers import AWKWARD, YCB
 
@@ -124,8 +124,8 @@ def test_plain_obj_fast_path_matches_trimesh_reader():
     import glob
     import io
 
-    from graspforge.stages._obj import parse_plain_obj
-    from graspforge.stages.objects import _geometry_only
+    from graspforge.stages.mesh.obj_format import parse_plain_obj
+    from graspforge.stages.mesh.objects import _geometry_only
 
     paths = sorted(glob.glob(str(YCB / "*" / "textured.obj")))[:8]
     for p in paths:

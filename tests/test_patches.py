@@ -5,10 +5,10 @@ import pytest
 import trimesh
 
 from graspforge.schemas import PATCH_PAIRS, disc_size
-from graspforge.stages.grasps import GraspParams, grasps_from_user
-from graspforge.stages.patch_pairs import disc_mask, join_patch_pairs
-from graspforge.stages.patches import PatchParams, extract_patches, pixel_offsets
-from graspforge.stages.robustness import RobustnessParams, label_robustness
+from graspforge.stages.mesh.grasps import GraspParams, grasps_from_user
+from graspforge.stages.mesh.patch_pairs import disc_mask, join_patch_pairs
+from graspforge.stages.mesh.patches import PatchParams, extract_patches, pixel_offsets
+from graspforge.stages.mesh.robustness import RobustnessParams, label_robustness
 
 
 def _user(mesh, center, axis, approach):

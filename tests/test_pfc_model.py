@@ -4,12 +4,12 @@ import pyarrow as pa
 import pytest
 import trimesh
 from graspforge.schemas import PATCH_PAIRS, disc_size
-from graspforge.stages.errors import BadInput
-from graspforge.stages.forest import predict_one_fast, predict_proba_fast
-from graspforge.stages.grasps import GraspParams, sample_grasps
-from graspforge.stages.patch_pairs import join_patch_pairs
-from graspforge.stages.patches import extract_patches
-from graspforge.stages.pfc_model import (
+from graspforge.stages.common.errors import BadInput
+from graspforge.stages.models.balanced_forest import predict_one_fast, predict_proba_fast
+from graspforge.stages.mesh.grasps import GraspParams, sample_grasps
+from graspforge.stages.mesh.patch_pairs import join_patch_pairs
+from graspforge.stages.mesh.patches import extract_patches
+from graspforge.stages.models.pfc_model import (
     DISC_SENTINEL_M,
     RegressionForestParams,
     feature_names,
@@ -23,7 +23,7 @@ from graspforge.stages.pfc_model import (
     predict_reference,
     regression_forest,
 )
-from graspforge.stages.robustness import RobustnessParams, label_robustness
+from graspforge.stages.mesh.robustness import RobustnessParams, label_robustness
 
 SMALL = RegressionForestParams(n_trees=12, max_depth=8, min_samples_leaf=2)
 

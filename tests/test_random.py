@@ -3,7 +3,7 @@ import hashlib
 
 import numpy as np
 
-from graspforge.stages._random import GAMMA, hash_ids, normal, splitmix64, uniform
+from graspforge.stages.common.randomness import GAMMA, hash_ids, normal, splitmix64, uniform
 
 MASK = (1 << 64) - 1
 
@@ -81,7 +81,7 @@ def test_hash_ids_stable_nonnegative_distinct():
 
 
 def test_normal_planar_layout_prefix_and_key_independence():
-    from graspforge.stages._random import normal_planar
+    from graspforge.stages.common.randomness import normal_planar
     keys = np.array([5, 9, 11], dtype=np.uint64)
     p = normal_planar(keys, 40, 13)
     assert p.shape == (13, 3, 40) and p.flags.c_contiguous

@@ -12,10 +12,10 @@ import pytest
 from PIL import Image
 from scipy import ndimage
 
-from graspforge.stages.candidates import CandidateParams, generate_candidates
-from graspforge.stages.captures import CaptureSpec, load_frame, parse_camera_json
-from graspforge.stages.diagnostics import DiagnosticsParams, diagnose_frame
-from graspforge.stages.support import SupportParams, frame_with_support
+from graspforge.stages.scene.candidates import CandidateParams, generate_candidates
+from graspforge.stages.scene.captures import CaptureSpec, load_frame, parse_camera_json
+from graspforge.stages.scene.frame_diagnostics import DiagnosticsParams, diagnose_frame
+from graspforge.stages.scene.support import SupportParams, frame_with_support
 
 from .helpers import SHARED
 

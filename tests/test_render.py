@@ -11,8 +11,8 @@ from trimesh.ray.ray_triangle import RayMeshIntersector as PlainIntersector
 
 from graspforge.schemas import FRAMES
 from graspforge.stages import BadInput
-from graspforge.stages.frame import Frame, frame_from_record, frame_record, layout_from_list
-from graspforge.stages.render import (
+from graspforge.stages.scene.rgbd import Frame, frame_from_record, frame_record, layout_from_list
+from graspforge.stages.scene.render import (
     RenderParams,
     add_depth_holes,
     add_sensor_noise,

@@ -6,9 +6,9 @@ import pytest
 
 from graspforge.schemas import REPLICA_PARAMS
 from graspforge.schemas.descriptors import REGISTRY, names
-from graspforge.stages.candidates import CandidateParams, generate_candidates
-from graspforge.stages.descriptors import DescriptorParams, compute_descriptors
-from graspforge.stages.replicas import (ReplicaDraw, ReplicaParams, compute_replicas,
+from graspforge.stages.scene.candidates import CandidateParams, generate_candidates
+from graspforge.stages.scene.descriptors import DescriptorParams, compute_descriptors
+from graspforge.stages.scene.replicas import (ReplicaDraw, ReplicaParams, compute_replicas,
                                         draw_replicas, perturb_frame)
 
 from ._synthetic import scene_frame

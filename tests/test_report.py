@@ -89,7 +89,7 @@ def _scene_tables(rng, replica_path="scene_replicas"):
                                     "ece_freq", "brier")):
             v = round(0.70 + 0.02 * j - 0.01 * k if k < 5 else 0.05 + 0.01 * j, 3)
             metrics.append(_metric_row("scene", model, "clean", metric, v, frame.size, n_frames))
-    # robustness metrics as stages/evaluation.py writes them: path "scene_replicas", with its own clean row
+    # robustness metrics as stages/models/evaluation.py writes them: path "scene_replicas", with its own clean row
     conds = (("clean",) if replica_path == "scene_replicas" else ()) + CONDITIONS
     for cond in conds:
         for metric in ("accuracy", "f1", "roc_auc"):
@@ -111,7 +111,7 @@ def _scene_tables(rng, replica_path="scene_replicas"):
               "mean_difference": 0.01 * (i + 1), "p_value": 0.004 * (i + 1), "p_holm": min(1.0, 0.02 * (i + 1)),
               "n_clusters": n_frames, "exact": True} for i, m in enumerate(SCENE_MODELS[1:])]
     # acceptance table of the calibrated forest, gated as METHODS D (clearance >= 8 mm, reach >= 0)
-    from graspforge.stages.statistics import acceptance_table
+    from graspforge.stages.models.statistics import acceptance_table
 
     fs = np.array(rows["score"][:frame.size])
     acc = {k: [] for k in schemas.ACCEPTANCE.schema.names}

@@ -9,11 +9,11 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from graspforge.schemas import ROBUSTNESS
-from graspforge.stages._geometry import center_of_mass, intersector
-from graspforge.stages.grasps import GraspParams, sample_grasps
-from graspforge.stages.objects import prepare_object
-from graspforge.stages._tables import column_vec3
-from graspforge.stages.robustness import (PROFILES, RobustnessParams, draw_perturbations,
+from graspforge.stages.common.geometry import center_of_mass, intersector
+from graspforge.stages.mesh.grasps import GraspParams, sample_grasps
+from graspforge.stages.mesh.objects import prepare_object
+from graspforge.stages.common.tables import column_vec3
+from graspforge.stages.mesh.robustness import (PROFILES, RobustnessParams, draw_perturbations,
                                           force_closure, grasp_keys, label_robustness)
 
 MUSTARD = (Path(__file__).resolve().parents[1].parent / "shared" / "data" / "meshes" / "ycb"
@@ -175,7 +175,7 @@ def test_vectorised_equals_per_sample_reference(mustard):
 
 def test_label_independent_of_block_size(mustard, monkeypatch):
     """Blocks only bound the temporaries: counts are the same for any block size."""
-    import graspforge.stages.robustness as rob
+    import graspforge.stages.mesh.robustness as rob
     mesh, g = mustard
     ref = _label(mesh, g, "dexnet2016")
     for block in (1, 150, 10**6):
@@ -192,7 +192,7 @@ def test_label_path_equals_perturb_lines_and_force_closure(mustard):
     base = int(np.random.default_rng(seed).integers(0, 2**63))
     pert = draw_perturbations(grasp_keys(g.column("grasp_id").to_numpy(), base), prof)
     com, _ = center_of_mass(mesh)
-    from graspforge.stages.robustness import perturb_lines
+    from graspforge.stages.mesh.robustness import perturb_lines
     pc, pv = perturb_lines(column_vec3(g, "center"), column_vec3(g, "axis"), pert, com)
     fc = force_closure(intersector(mesh), pc.reshape(-1, 3), pv.reshape(-1, 3),
                        pert.mu.reshape(-1), 0.08)

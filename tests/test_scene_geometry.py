@@ -6,11 +6,11 @@ import numpy as np
 import trimesh
 
 from graspforge.schemas.descriptors import names
-from graspforge.stages.candidates import make_candidates
-from graspforge.stages.descriptors import DescriptorParams, compute_descriptors
-from graspforge.stages.frame import Frame
-from graspforge.stages.gripper import FRANKA_PANDA
-from graspforge.stages.render import backproject, render_depth
+from graspforge.stages.scene.candidates import make_candidates
+from graspforge.stages.scene.descriptors import DescriptorParams, compute_descriptors
+from graspforge.stages.scene.rgbd import Frame
+from graspforge.stages.common.gripper import FRANKA_PANDA
+from graspforge.stages.scene.render import backproject, render_depth
 from tests._synthetic import intrinsics, top_down
 
 SHAPE = (240, 320)

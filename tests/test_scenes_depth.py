@@ -10,10 +10,10 @@ import math
 import numpy as np
 import pytest
 
-from graspforge.stages.candidates import CandidateParams, generate_candidates
-from graspforge.stages.objects import prepare_object
-from graspforge.stages.render import RenderParams, render_scene
-from graspforge.stages.support import SupportParams, frame_with_support
+from graspforge.stages.scene.candidates import CandidateParams, generate_candidates
+from graspforge.stages.mesh.objects import prepare_object
+from graspforge.stages.scene.render import RenderParams, render_scene
+from graspforge.stages.scene.support import SupportParams, frame_with_support
 
 from .helpers import ycb
 
@@ -99,8 +99,8 @@ def test_a_real_frame_with_a_declared_pose_uses_it_and_the_metric_box(meshes):
     """A rendered frame stripped to what a real capture has (no masks, no layout, the true pose
     declared): the pose is kept, the table height comes from the support surface, the metric
     workspace box applies and candidates land on the objects."""
-    from graspforge.stages.candidates import table_z
-    from graspforge.stages.frame import Frame
+    from graspforge.stages.scene.candidates import table_z
+    from graspforge.stages.scene.rgbd import Frame
 
     f = _scene(meshes, "oblique_tabletop", 4)
     truth = f.masks

@@ -1,12 +1,12 @@
-"""Stability screening (stages/screening.py, METHODS C): hand-computed stability, ε and
+"""Stability screening (stages/models/stability.py, METHODS C): hand-computed stability, ε and
 thresholds, fast CPI against a naive permute-and-predict loop, CPI vs marginal permutation on
 constructed copies and surrogates, groups, strata, redundancy order, J(k), latency, provenance."""
 import numpy as np
 import pyarrow as pa
 import pytest
-from graspforge.stages import _cpi
-from graspforge.stages.forest import ForestParams, fit_forest, predict_proba_fast
-from graspforge.stages.screening import (
+from graspforge.stages.models import cpi as _cpi
+from graspforge.stages.models.balanced_forest import ForestParams, fit_forest, predict_proba_fast
+from graspforge.stages.models.stability import (
     PROVENANCE_SCHEMA,
     conditional_permutation_importance,
     correlation_groups,
@@ -62,7 +62,7 @@ def test_sign_flipping_feature_has_low_stability():
 
 
 def test_stability_row_chunks_do_not_change_the_result(monkeypatch):
-    from graspforge.stages import screening
+    from graspforge.stages.models import stability as screening
 
     rng = np.random.default_rng(1)
     reps = rng.normal(1.0, 0.3, size=(50, 5, 3))
@@ -261,7 +261,7 @@ def test_fast_cpi_exact_with_small_chunks_and_few_rows(mixed_forest, monkeypatch
 
 def test_fast_cpi_exact_with_many_tree_groups(monkeypatch):
     """The predictor sums tree groups separately; the fast path must follow that order."""
-    from graspforge.stages import _forest_arrays
+    from graspforge.stages.models import forest_arrays as _forest_arrays
 
     monkeypatch.setattr(_forest_arrays, "_NODES_PER_GROUP", 400)
     X, y, groups = _mixed_data(1, 1600)

@@ -1,4 +1,4 @@
-"""Nested-fold feature selection (stages/selection.py, METHODS C) on synthetic data with known
+"""Nested-fold feature selection (stages/models/screening.py, METHODS C) on synthetic data with known
 structure: an informative feature, a noisy copy of it, an unstable informative feature, stable
 noise; stability / gate / redundancy reasons, the ablations, the latency term, J(k) and T_inf
 recomputed by hand, determinism under another map."""
@@ -8,9 +8,9 @@ import pickle
 import numpy as np
 import pyarrow as pa
 import pytest
-from graspforge.stages.errors import BadInput
-from graspforge.stages.screening import PROVENANCE_SCHEMA
-from graspforge.stages.selection import (
+from graspforge.stages.common.errors import BadInput
+from graspforge.stages.models.stability import PROVENANCE_SCHEMA
+from graspforge.stages.models.screening import (
     SelectionParams,
     SelectionResult,
     balanced_error,

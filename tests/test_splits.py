@@ -1,4 +1,4 @@
-"""Tests of the group-preserving splits (stages/splits.py).
+"""Tests of the group-preserving splits (stages/models/splits.py).
 
 Every property is checked on the group ids themselves (sets of names per fold), never against
 values produced by the code under test.
@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from graspforge.stages.errors import BadInput
-from graspforge.stages.splits import group_folds, inner_split
+from graspforge.stages.common.errors import BadInput
+from graspforge.stages.models.splits import group_folds, inner_split
 
 
 def _rows(n_groups=23, seed=0, reps=(1, 9)):

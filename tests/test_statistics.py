@@ -11,8 +11,8 @@ import itertools
 
 import numpy as np
 import pytest
-from graspforge.stages import statistics as st
-from graspforge.stages.errors import BadInput
+from graspforge.stages.models import statistics as st
+from graspforge.stages.common.errors import BadInput
 from sklearn import metrics as skm
 
 # --------------------------------------------------------------------------------------------

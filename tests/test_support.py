@@ -8,11 +8,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from graspforge.stages.candidates import CandidateParams, generate_candidates, prepare
-from graspforge.stages.captures import fit_plane
-from graspforge.stages.diagnostics import DiagnosticsParams, diagnose_frame
-from graspforge.stages.render import backproject
-from graspforge.stages.support import (
+from graspforge.stages.scene.candidates import CandidateParams, generate_candidates, prepare
+from graspforge.stages.scene.captures import fit_plane
+from graspforge.stages.scene.frame_diagnostics import DiagnosticsParams, diagnose_frame
+from graspforge.stages.scene.render import backproject
+from graspforge.stages.scene.support import (
     SupportParams,
     base_from_plane,
     find_support,
