@@ -817,22 +817,22 @@ def validate_catalog(path: str | Path) -> CatalogSpec:
 def _param_problems(spec: CatalogSpec) -> list[Problem]:
     """Build every stage's params from the catalog's overrides, as a run would (a string
     where a number belongs, a negative count, an unknown name)."""
-    from .dataset_stages import build_dataset_params, dataset_stages
-    from .registry import build_params, stages
+    from .params import build_params
+    from .registry import stages
 
-    table, ds = stages(), dataset_stages()
+    table = stages()
     problems = []
     for name, overrides in (spec.params or {}).items():
+        if name not in table:
+            problems.append(Problem(f"params.{name}", "no stage of that name; stages are " + ", ".join(table)))
+            continue
         try:
-            if name in table:
-                build_params(table[name], overrides, spec.gripper)
-            elif name in ds:
-                build_dataset_params(ds[name], overrides)
-            else:
-                problems.append(Problem(f"params.{name}", "no stage of that name; stages are "
-                                        + ", ".join([*table, *ds])))
+            build_params(table[name].params, overrides, name, spec.gripper)
         except (TypeError, ValueError) as exc:
-            problems.append(Problem(f"params.{name}", str(exc).removeprefix(f"params.{name}: ")))
+            where, _, why = str(exc).partition(": ")
+            if not where.startswith(f"params.{name}"):
+                where, why = f"params.{name}", str(exc)
+            problems.append(Problem(where, why))
     return problems
 
 
@@ -962,6 +962,12 @@ class Catalog:
         if as_xarray:
             return self.load_xarray(name, filters=filters, columns=columns)
         ds = self._datasets()
+        if name in ds and ds[name].get("format") not in ("parquet", "zarr"):  # a model artifact
+            from .registry import producers
+
+            info = ds[name]
+            files = {f: self.store.read_bytes(f"{info['path']}/{f}") for f in info["files"]}
+            return producers()[name].load(name, files, self.store.url(info["path"]))
         if name in ds:
             table = self.store.read_dataset(name, ds[name], filters=filters, columns=columns)
             return table.to_pandas() if as_pandas and isinstance(table, pa.Table) else table

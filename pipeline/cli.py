@@ -15,6 +15,8 @@ from typing import Any
 
 import yaml
 
+from graspforge.report.summary import flagged_frames, run_summary
+
 __all__ = ["main"]
 
 
@@ -44,108 +46,6 @@ def _overrides(args) -> dict[str, dict[str, Any]]:
     return merged
 
 
-def _descriptor_names() -> list[str]:
-    from graspforge.schemas.descriptors import names
-
-    return names()
-
-
-def _summary(store_root: str, result) -> str:
-    import pyarrow.compute as pc
-
-    from .store import Store
-
-    store = Store(store_root)
-    cur = store.current().get("datasets", {})
-    lines = [f"run {result.run_id}: " + ("committed" if result.committed else "nothing new to commit")]
-
-    def rows(name):
-        return cur[name]["rows"] if name in cur else 0
-
-    lines.append(f"  objects      {rows('objects')}")
-    lines.append(f"  grasps       {rows('grasps')}")
-    if "robustness" in cur and rows("robustness"):
-        t = store.read_dataset("robustness", cur["robustness"], columns=["pfc"])
-        lines.append(f"  mean pfc     {pc.mean(t['pfc']).as_py():.3f}  (profile "
-                     f"{result.manifest['params'].get('robustness', {}).get('profile', '?')})")
-    if "frames" in cur:
-        lines.append(f"  frames       {rows('frames')}")
-        lines.append(f"  candidates   {rows('candidates')}  ({len(_descriptor_names())} descriptors, "
-                     f"{result.manifest['params'].get('replicas', {}).get('n_replicas', '?')} replicas each)")
-    if "frame_diagnostics" in cur and rows("frame_diagnostics"):
-        t = store.read_dataset("frame_diagnostics", cur["frame_diagnostics"],
-                               columns=["frame_id", "candidates", "flagged", "reason"]).to_pylist()
-        bad = [r for r in t if r["flagged"]]
-        lines.append(f"  few cands    {len(bad)} of {len(t)} frame(s) below min_candidates"
-                     + (":" if bad else ""))
-        for r in bad[:10]:
-            lines.append(f"    - {r['frame_id']} ({r['candidates']}): {r['reason']}")
-        if len(bad) > 10:
-            lines.append(f"    … {len(bad) - 10} more: graspforge query --store {store_root} "
-                         "\"SELECT frame_id, candidates, reason FROM frame_diagnostics WHERE flagged\"")
-    if "candidate_labels" in cur and rows("candidate_labels"):
-        t = store.read_dataset("candidate_labels", cur["candidate_labels"], columns=["feasible"])
-        share = pc.mean(pc.cast(t["feasible"], "int8")).as_py()
-        lines.append(f"  feasible     {share:.1%} of {t.num_rows} labelled candidates (rendered scenes)")
-    q = result.quarantined
-    lines.append(f"  quarantined  {len(q)}")
-    for r in q[:10]:
-        lines.append(f"    - {r['entry']} [{r['stage']}]: {r['reason']}")
-    if len(q) > 10:
-        lines.append(f"    … {len(q) - 10} more: graspforge query --store {store_root} \"SELECT * FROM quarantine\"")
-    empty = result.manifest.get("objects_without_grasps", [])
-    if empty:
-        lines.append(f"  no grasps    {len(empty)} object(s): {', '.join(empty[:6])}{' …' if len(empty) > 6 else ''}")
-        rule = result.manifest["params"].get("grasps", {}).get("contact_rule")
-        lines.append("               (wider than the gripper opening everywhere"
-                     + (", or thin walls: try --set grasps.contact_rule=outermost)" if rule == "first_exit" else ")"))
-    lines += _model_lines(store, cur, result.manifest)
-    computed = {k: v["computed"] for k, v in result.manifest["stages"].items()}
-    lines.append("  computed     " + ", ".join(f"{k} {v}" for k, v in computed.items()))
-    done = {k: v["status"] + (" (cached)" if v.get("cached") else "")
-            for k, v in result.manifest.get("dataset_stages", {}).items()}
-    if done:
-        lines.append("  models       " + ", ".join(f"{k} {v}" for k, v in done.items()))
-    lines.append(f"  wall time    {result.manifest['timings']['total_s']:.1f} s")
-    lines.append(f"  store        {store.location}")
-    lines.append(f"  manifest     {result.manifest_path}")
-    lines.append(f"  query        graspforge query --store {store_root} "
-                 "\"SELECT object_id, count(*) AS n, avg(pfc) AS pfc FROM robustness GROUP BY 1 ORDER BY 3 DESC\"")
-    return "\n".join(lines)
-
-
-def _model_lines(store, cur: dict, manifest: dict) -> list[str]:
-    """Headline metrics with their 95 % intervals, and why a model stage was skipped."""
-    lines = []
-    if "metrics" in cur and cur["metrics"]["rows"]:
-        m = store.read_dataset("metrics", cur["metrics"]).to_pylist()
-        pick = {("scene", "forest", "clean", "f1"), ("scene", "forest", "clean", "roc_auc"),
-                ("scene", "forest", "clean", "ece_width"), ("pfc", "forest", "clean", "mae"),
-                ("pfc", "forest", "clean", "weighted_auc"), ("pfc", "median", "clean", "mae")}
-        for r in m:
-            if (r["path"], r["model"], r["condition"], r["metric"]) in pick:
-                lines.append(f"  {r['path']:<5} {r['model']:<7} {r['metric']:<12} {r['value']:.3f} "
-                             f"[{r['ci_low']:.3f}, {r['ci_high']:.3f}]  ({r['n_clusters']} "
-                             f"{'scenes' if r['path'] == 'scene' else 'objects'})")
-    for name, st in manifest.get("dataset_stages", {}).items():
-        if st.get("status") == "skipped":
-            lines.append(f"  {name:<12} skipped: {st.get('reason', '')}")
-    return lines
-
-
-def _flagged_frames(result) -> list[dict] | None:
-    """Frames of the run's committed frame_diagnostics with too few candidates (None: no such
-    dataset in the run)."""
-    info = result.manifest.get("outputs", {}).get("frame_diagnostics")
-    if not info:
-        return None
-    from .store import Store
-
-    t = Store(result.manifest["store"]).read_dataset(
-        "frame_diagnostics", info, columns=["frame_id", "candidates", "flagged", "reason"])
-    return [{k: r[k] for k in ("frame_id", "candidates", "reason")} for r in t.to_pylist() if r["flagged"]]
-
-
 def _write_summary(path: str | None, status: str, code: int, error: str | None, result=None) -> None:
     """The machine-readable run summary for alerting, written atomically after every run."""
     if not path:
@@ -158,7 +58,7 @@ def _write_summary(path: str | None, status: str, code: int, error: str | None, 
     if result is not None:
         doc.update({"run_id": result.run_id, "committed": result.committed,
                     "quarantined": len(result.quarantined),
-                    "frames_flagged": _flagged_frames(result),
+                    "frames_flagged": flagged_frames(result),
                     "stages": result.manifest["stages"],
                     "outputs": {k: v["rows"] for k, v in result.manifest["outputs"].items()},
                     "manifest": str(result.manifest_path)})
@@ -201,9 +101,9 @@ def _cmd_run(args) -> int:
         # the data; what finished is cached, and nothing of this run was committed
         return fail("failed", 1, f"{exc}. Check the workers' memory and logs, then rerun: finished "
                     "units are cached and nothing of this run was committed.")
-    print(_summary(args.store, result))
+    print(run_summary(args.store, result))
     if not args.no_report:
-        from .report import build_report
+        from graspforge.report.html import build_report
 
         try:
             print(f"  report       {build_report(args.store, result.run_id)}")
@@ -284,7 +184,7 @@ def _cmd_gc(args) -> int:
 
 
 def _cmd_report(args) -> int:
-    from .report import build_report
+    from graspforge.report.html import build_report
 
     try:
         path = build_report(args.store, args.run_id, out=args.out)
@@ -381,7 +281,24 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("name", nargs="?", help="source or dataset (describe)")
     c.add_argument("--store", help="store whose committed datasets to include")
     c.set_defaults(func=_cmd_catalog)
+
+    d = sub.add_parser("dag", help="the stages and what connects them (Mermaid + table, from the declarations)")
+    d.add_argument("--output", help="write the page here (e.g. docs/dag.md) instead of printing it")
+    d.set_defaults(func=_cmd_dag)
     return p
+
+
+def _cmd_dag(args) -> int:
+    from .dag import dag_markdown
+    from .store import atomic_write_bytes
+
+    page = dag_markdown()
+    if args.output:
+        atomic_write_bytes(Path(args.output).resolve(), page.encode())
+        print(f"wrote {args.output}")
+    else:
+        print(page, end="")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

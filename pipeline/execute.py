@@ -1,24 +1,33 @@
 """Worker side: run one batch of units of one stage and store each unit's output.
 
 A Dask task is one batch (many entries), never one grasp. Each unit is independent: its
-randomness comes from its identity (:mod:`.seeds`), its output goes to its own content-
-addressed files, and bad input becomes a quarantined marker instead of an exception, so one
-broken mesh or frame never takes the batch, or the run, down with it.
+randomness comes from its identity (:mod:`graspforge.seeds`), its output goes to its own
+content-addressed files, and bad input becomes a quarantined marker instead of an exception,
+so one broken mesh or frame never takes the batch, or the run, down with it.
+
+Every argument of a stage function is wired from its declaration's inputs
+(:mod:`graspforge.stage`); nothing here knows a stage by name.
 """
 from __future__ import annotations
 
+import os
 import time
 import traceback
 from collections import OrderedDict
 from typing import Any, Callable
 
+import pyarrow as pa
+
+from graspforge import stage as decl
+from graspforge.hashing import digest, sha256_hex
+from graspforge.seeds import rng as seeded_rng
+
 from .catalog import GraspSource
 from .plan import Unit, read_user_grasps
-from .registry import UnitContext, stages
-from .seeds import unit_rng
+from .registry import stages, table_schema
 from .store import Store
 
-__all__ = ["run_batch"]
+__all__ = ["run_batch", "as_unit_output", "EntryFiles", "stage_kwargs"]
 
 
 class _LRU:
@@ -40,49 +49,127 @@ class _LRU:
         return value
 
 
-_MESHES = _LRU(48)
-_FRAMES = _LRU(8)
+_LOADED: dict[str, _LRU] = {}
 
 
-def _mesh(store: Store, key: str):
-    from graspforge.stages.mesh.objects import mesh_from_arrays
+def loaded(store: Store, stage_name: str, key: str) -> Any:
+    """The unit ``key`` of ``stage_name`` decoded by that stage's ``load`` (cached per worker)."""
+    s = stages()[stage_name]
+    if s.load is None:
+        raise TypeError(f"stage {stage_name!r} declares no load, so it cannot be a Loaded input")
+    cache = _LOADED.setdefault(stage_name, _LRU(s.load_cache))
 
     def make():
-        a = store.read_unit_arrays("objects", key)
-        return mesh_from_arrays(a["vertices"], a["faces"])
+        table = store.read_unit_table(stage_name, key) if table_schema(s) is not None else None
+        return s.load(table, store.read_unit_arrays(stage_name, key))
 
-    return _MESHES.get(key, make)
-
-
-def _frame(store: Store, key: str):
-    from graspforge.stages.scene.rgbd import frame_from_record
-
-    return _FRAMES.get(key, lambda: frame_from_record(store.read_unit_table("frames", key).to_pylist()[0],
-                                                      store.read_unit_arrays("frames", key)))
+    return cache.get(key, make)
 
 
-def _usable(store: Store, unit: Unit):
-    """(object_id, objects key, poses key) of the scene's objects whose mesh and poses are ok."""
-    for oid, key, pkey in unit.scene_objects:
-        m, p = store.unit_marker("objects", key), store.unit_marker("poses", pkey)
-        if m is not None and m["status"] == "ok" and p is not None and p["status"] == "ok":
-            yield oid, key, pkey
+class EntryFiles:
+    """The files of one entry for an :class:`graspforge.stage.EntryFiles` input: ``sizes``
+    (role -> bytes on disk) and ``read()`` (role -> content), which checks the content
+    against the fingerprint the run was planned with. Unreadable files raise ``BadInput``."""
+
+    def __init__(self, entry: Any, fingerprint: str):
+        self.entry, self.fingerprint = entry, fingerprint
+        if entry.kind == "object":
+            self.files = [("mesh", entry.path, entry.rel_path)]
+        else:
+            self.files = list(zip(getattr(entry, "roles", ()), getattr(entry, "paths", ()),
+                                  getattr(entry, "rel_paths", ())))
+
+    @staticmethod
+    def _bad(rel: str, exc: OSError):
+        from graspforge.stages import BadInput
+
+        return BadInput(f"cannot read {rel}: {exc.strerror or exc}")
+
+    @property
+    def sizes(self) -> dict[str, int]:
+        out = {}
+        for role, path, rel in self.files:
+            try:
+                out[role] = os.stat(path).st_size
+            except OSError as exc:
+                raise self._bad(rel, exc) from None
+        return out
+
+    def read(self) -> dict[str, bytes]:
+        from graspforge.stages import BadInput
+
+        out = {}
+        for role, path, rel in self.files:
+            try:
+                with open(path, "rb") as f:
+                    out[role] = f.read()
+            except OSError as exc:
+                raise self._bad(rel, exc) from None
+        shas = [sha256_hex(b) for b in out.values()]
+        now = shas[0] if self.entry.kind == "object" else digest(shas)
+        if out and now != self.fingerprint:
+            where = self.files[0][2] if len(self.files) == 1 else self.entry.rel_path or self.entry.entry_id
+            raise BadInput(f"{where} changed while the run was being planned; rerun to pick it up")
+        return out
 
 
-def _scene_meshes(store: Store, unit: Unit) -> dict[str, Any]:
-    """Prepared meshes of the scene's usable objects, in the scene's order."""
-    return {oid: _mesh(store, key) for oid, key, _ in _usable(store, unit)}
+def _usable(store: Store, unit: Unit, scene_stages: tuple[str, ...]):
+    """(object_id, {stage: key}) of the scene's objects whose units of every scene stage are ok."""
+    for oid, *keys in unit.scene_objects:
+        ks = dict(zip(scene_stages, keys))
+        ms = [store.unit_marker(st, k) for st, k in ks.items()]
+        if all(m is not None and m["status"] == "ok" for m in ms):
+            yield oid, ks
 
 
-def _scene_poses(store: Store, unit: Unit) -> dict[str, tuple]:
-    out = {}
-    for oid, _, pkey in _usable(store, unit):
-        a = store.read_unit_arrays("poses", pkey)
-        out[oid] = (a["rotations"], a["probs"], a["hull_vertices"])
-    return out
+def stage_kwargs(s: decl.Stage, unit: Unit, entry: Any, *, store: Store, seed: int,
+                 fingerprint: str, params_of: dict[str, Any], grasp_sources: dict[str, GraspSource],
+                 gripper: Any) -> dict[str, Any]:
+    """The keyword arguments of a per-entry stage function for one unit, from its declaration."""
+    kw: dict[str, Any] = {}
+    usable = None
+    for arg, inp in s.inputs.items():
+        if isinstance(inp, decl.Entry):
+            kw[arg] = entry
+        elif isinstance(inp, decl.EntryFiles):
+            kw[arg] = EntryFiles(entry, fingerprint)
+        elif isinstance(inp, decl.Table):
+            kw[arg] = store.read_unit_table(inp.stage, unit.upstream[inp.stage])
+        elif isinstance(inp, decl.Arrays):
+            kw[arg] = store.read_unit_arrays(inp.stage, unit.upstream[inp.stage])
+        elif isinstance(inp, decl.Loaded):
+            kw[arg] = loaded(store, inp.stage, unit.upstream[inp.stage])
+        elif isinstance(inp, decl.SceneObjects):
+            if usable is None:
+                usable = list(_usable(store, unit, s.scene_stages))
+            kw[arg] = {oid: loaded(store, inp.stage, ks[inp.stage]) for oid, ks in usable}
+        elif isinstance(inp, decl.ParamsOf):
+            kw[arg] = params_of[inp.stage]
+        elif isinstance(inp, decl.Gripper):
+            kw[arg] = gripper
+        elif isinstance(inp, decl.UserGrasps):
+            kw[arg] = [(name, read_user_grasps(grasp_sources[name], unit.entry_id))
+                       for name, _ in unit.user_grasps]
+        elif isinstance(inp, decl.Rng):
+            kw[arg] = seeded_rng(seed, s.name, unit.entry_id)
+        else:  # the declaration's own check refuses these; a new Input type needs wiring here
+            raise TypeError(f"stage {s.name}: no wiring for input {arg!r} ({type(inp).__name__})")
+    return kw
 
 
-def _upstream_status(store: Store, unit: Unit) -> str | None:
+def as_unit_output(result: Any) -> decl.UnitOutput:
+    """A stage's return value as a UnitOutput (a Table, a dict of arrays, or one already)."""
+    if isinstance(result, decl.UnitOutput):
+        return result
+    if isinstance(result, pa.Table):
+        return decl.UnitOutput(table=result)
+    if isinstance(result, dict):
+        return decl.UnitOutput(arrays=result)
+    raise TypeError(f"a stage returns a pyarrow Table, a dict of arrays or a UnitOutput, "
+                    f"not {type(result).__name__}")
+
+
+def _upstream_status(store: Store, unit: Unit, scene_stages: tuple[str, ...]) -> str | None:
     """None if every upstream unit is ok, else the name of the first quarantined one."""
     for stage, key in unit.upstream.items():
         m = store.unit_marker(stage, key)
@@ -91,25 +178,27 @@ def _upstream_status(store: Store, unit: Unit) -> str | None:
                                "the scheduler ran this task too early")
         if m["status"] != "ok":
             return stage
-    for oid, key, pkey in unit.scene_objects:
-        if store.unit_marker("objects", key) is None or store.unit_marker("poses", pkey) is None:
+    for oid, *keys in unit.scene_objects:
+        if any(store.unit_marker(st, k) is None for st, k in zip(scene_stages, keys)):
             raise RuntimeError(f"scene object {oid} of {unit.entry_id} is not prepared yet")
     return None
 
 
-def run_batch(stage_name: str, units: list[Unit], entries: dict[str, Any], params: Any,
+def run_batch(stage_name: str, units: list[Unit], entries: dict[str, Any], params: dict[str, Any],
               seed: int, store_root: str, fingerprints: dict[str, str],
               grasp_sources: dict[str, GraspSource], *_after: Any,
-              gripper: Any = None, stage_params: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+              gripper: Any = None) -> list[dict[str, Any]]:
     """Run ``units`` of ``stage_name``; return one small summary per unit.
 
-    ``_after`` carries the futures of upstream batches so Dask orders the tasks; their values
-    are not used.
+    ``params`` holds the stage's own params under its name and those its ``ParamsOf``
+    inputs name. ``_after`` carries the futures of upstream batches so Dask orders the tasks;
+    their values are not used.
     """
     from graspforge.stages import BadInput
 
-    stage = stages()[stage_name]
-    schema = stage.table_schema()
+    s = stages()[stage_name]
+    own = params[stage_name]
+    schema = table_schema(s, own)
     store = Store(store_root)
     out = []
     for unit in units:
@@ -117,29 +206,18 @@ def run_batch(stage_name: str, units: list[Unit], entries: dict[str, Any], param
         if store.unit_marker(stage_name, unit.key) is not None:  # done by an earlier attempt
             out.append({"entry_id": unit.entry_id, "key": unit.key, "status": "cached", "seconds": 0.0})
             continue
-        blocked = _upstream_status(store, unit)
+        blocked = _upstream_status(store, unit, s.scene_stages)
         if blocked is not None:
             out.append({"entry_id": unit.entry_id, "key": unit.key, "status": "skipped",
                         "reason": f"upstream {blocked} quarantined", "seconds": 0.0})
             continue
-        ctx = UnitContext(
-            entry=entry, params=params, rng=unit_rng(seed, stage_name, unit.entry_id),
-            fingerprint=fingerprints[unit.entry_id],
-            load_table=lambda s, u=unit: store.read_unit_table(s, u.upstream[s]),
-            load_arrays=lambda s, u=unit: store.read_unit_arrays(s, u.upstream[s]),
-            user_grasps=[(name, read_user_grasps(grasp_sources[name], unit.entry_id))
-                         for name, _ in unit.user_grasps],
-            load_mesh=(lambda u=unit: _mesh(store, u.upstream["objects"])) if "objects" in unit.upstream else None,
-            load_frame=(lambda u=unit: _frame(store, u.upstream["frames"])) if "frames" in unit.upstream else None,
-            load_scene_meshes=lambda u=unit: _scene_meshes(store, u),
-            load_scene_poses=lambda u=unit: _scene_poses(store, u),
-            gripper=gripper, stage_params=stage_params or {},
-        )
         t0 = time.perf_counter()
         marker = {"entry_id": unit.entry_id, "source": entry.source, "path": entry.rel_path,
                   "fingerprint": fingerprints[unit.entry_id]}
         try:
-            result = stage.run(ctx)
+            kw = stage_kwargs(s, unit, entry, store=store, seed=seed, fingerprint=fingerprints[unit.entry_id],
+                              params_of=params, grasp_sources=grasp_sources, gripper=gripper)
+            result = as_unit_output(s.func(**kw, params=own))
         except BadInput as exc:
             marker.update(status="quarantined", reason=str(exc))
             result = None
@@ -154,7 +232,7 @@ def run_batch(stage_name: str, units: list[Unit], entries: dict[str, Any], param
         if result is not None:
             if result.table is not None and schema is not None and not result.table.schema.equals(schema):
                 raise TypeError(f"stage {stage_name} returned a table that does not match the schema "
-                                f"of {stage.output}:\n{result.table.schema}")
+                                f"of {s.outputs[0]}:\n{result.table.schema}")
             store.write_unit(stage_name, unit.key, marker, table=result.table, arrays=result.arrays)
         else:
             store.write_unit(stage_name, unit.key, marker)

@@ -18,11 +18,13 @@ import pyarrow.parquet as pq
 
 from graspforge import schemas
 
+from graspforge.hashing import canonical_json, digest, sha256_file, sha256_hex
+from graspforge.seeds import rng as seeded_rng
+from graspforge.stage import Stage
+
 from .catalog import CatalogSpec, FrameEntry, GraspSource, MeshEntry, SceneSource
-from .hashing import canonical_json, digest, sha256_file, sha256_hex
-from .dataset_stages import DatasetStage, build_dataset_params, dataset_stages, resolve_dataset_stages
-from .registry import Stage, build_params, gripper_spec, resolve_stages
-from .seeds import unit_rng
+from .params import build_params, gripper_spec, merge
+from .registry import resolve, stages as all_stages
 from .store import Store
 
 __all__ = ["Unit", "Plan", "make_plan", "QuarantineRow", "read_user_grasps", "SceneEntry",
@@ -36,7 +38,8 @@ class Unit:
     key: str
     upstream: dict[str, str]
     user_grasps: tuple[tuple[str, str], ...] = ()  # (source name, fingerprint)
-    scene_objects: tuple[tuple[str, str, str], ...] = ()  # (object_id, objects key, poses key)
+    #: per object of a rendered scene: (object_id, its unit key of each scene stage, in order)
+    scene_objects: tuple[tuple[str, ...], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -63,7 +66,7 @@ def scene_entries(src: SceneSource, object_ids: list[str], seed: int) -> list[Sc
     out = []
     for i in range(src.scenes):
         sid = f"{src.name}-{i:04d}"
-        rng = unit_rng(seed, "scene_objects", sid)
+        rng = seeded_rng(seed, "scene_objects", sid)
         k = int(min(len(ids), rng.integers(int(lo), int(hi) + 1)))
         chosen = tuple(ids[j] for j in rng.choice(len(ids), size=k, replace=False)) if k else ()
         out.append(SceneEntry(entry_id=sid, source=src.name, index=i, object_ids=chosen, render=src.render))
@@ -94,7 +97,7 @@ class Plan:
     grasp_sources: dict[str, GraspSource] = field(default_factory=dict)
     quarantine: list[QuarantineRow] = field(default_factory=list)
     gripper: Any = None
-    dataset_stages: list[DatasetStage] = field(default_factory=list)
+    dataset_stages: list[Stage] = field(default_factory=list)
     dataset_params: dict[str, Any] = field(default_factory=dict)
 
     def stage(self, name: str) -> Stage:
@@ -124,7 +127,9 @@ def read_user_grasps(src: GraspSource, object_id: str | None = None) -> pa.Table
     return t.select(cols)
 
 
-def _user_grasp_fingerprints(src: GraspSource, known: set[str]) -> tuple[dict[str, str], list[QuarantineRow]]:
+def _user_grasp_fingerprints(src: GraspSource, known: set[str], stage: str) -> tuple[dict[str, str], list[QuarantineRow]]:
+    """Per object, the fingerprint of its user grasps; rows naming an unknown object are
+    quarantined under ``stage`` (the stage that reads user grasps)."""
     t = read_user_grasps(src)
     q: list[QuarantineRow] = []
     fps: dict[str, str] = {}
@@ -132,7 +137,7 @@ def _user_grasp_fingerprints(src: GraspSource, known: set[str]) -> tuple[dict[st
     for oid in sorted(set(map(str, ids))):
         rows = t.filter(pc.equal(t.column("object_id"), oid))
         if oid not in known:
-            q.append(QuarantineRow(entry=f"{src.name}/{oid}", source=src.name, stage="grasps",
+            q.append(QuarantineRow(entry=f"{src.name}/{oid}", source=src.name, stage=stage,
                                    reason=f"{rows.num_rows} grasp(s) name object_id {oid!r}, "
                                           "which no mesh source of the catalog provides",
                                    path=src.rel_path))
@@ -151,22 +156,13 @@ def _user_grasp_fingerprints(src: GraspSource, known: set[str]) -> tuple[dict[st
 def make_plan(catalog: CatalogSpec, store: Store, *, seed: int, only: list[str] | None = None,
               overrides: dict[str, dict[str, Any]] | None = None) -> Plan:
     """Resolve stages, params and keys, and find which units the store lacks."""
-    ds_table = dataset_stages()
-    if only:
-        named = [s for s in only if s in ds_table]
-        ds = resolve_dataset_stages(named) if named else []
-        entry_only = [s for s in only if s not in ds_table] + [n for d in ds for n in d.needs]
-    else:
-        ds, entry_only = resolve_dataset_stages(None), None
-    stages = resolve_stages(entry_only)
-    merged = {k: dict(v) for k, v in (catalog.params or {}).items()}
-    for k, v in (overrides or {}).items():
-        merged.setdefault(k, {}).update(v)
-    unknown = sorted(set(merged) - {s.name for s in resolve_stages(None)} - set(ds_table))
+    stages, ds = resolve(only)
+    merged = merge(catalog.params, overrides)
+    unknown = sorted(set(merged) - set(all_stages()))
     if unknown:
         raise ValueError(f"params given for unknown stage(s) {', '.join(unknown)}")
-    params = {s.name: build_params(s, merged.get(s.name, {}), catalog.gripper) for s in stages}
-    ds_params = {d.name: build_dataset_params(d, merged.get(d.name, {})) for d in ds}
+    params = {s.name: build_params(s.params, merged.get(s.name, {}), s.name, catalog.gripper) for s in stages}
+    ds_params = {d.name: build_params(d.params, merged.get(d.name, {}), d.name) for d in ds}
     gripper = gripper_spec(catalog.gripper)
     meshes = {e.entry_id: e for e in sorted(catalog.meshes, key=lambda e: e.entry_id)}
     fingerprints = {eid: sha256_file(e.path) for eid, e in meshes.items()}
@@ -190,8 +186,9 @@ def make_plan(catalog: CatalogSpec, store: Store, *, seed: int, only: list[str] 
 
     quarantine: list[QuarantineRow] = []
     user: dict[str, list[tuple[str, str]]] = {}
+    reader = next((s.name for s in all_stages().values() if s.uses_user_grasps), "user grasps")
     for src in sorted(catalog.grasp_sources, key=lambda s: s.name):
-        fps, q = _user_grasp_fingerprints(src, set(meshes))
+        fps, q = _user_grasp_fingerprints(src, set(meshes), reader)
         quarantine += q
         for oid, fp in fps.items():
             user.setdefault(oid, []).append((src.name, fp))
@@ -202,15 +199,15 @@ def make_plan(catalog: CatalogSpec, store: Store, *, seed: int, only: list[str] 
         for s in stages:
             if e.kind not in s.kinds or (s.scene_only and eid not in in_scenes):
                 continue
-            upstream = {u: units[(u, eid)].key for u in s.inputs}
-            ug = tuple(user.get(eid, ())) if s.name == "grasps" else ()
-            so = tuple((oid, units[("objects", oid)].key, units[("poses", oid)].key)
-                       for oid in e.object_ids) if s.scene_objects and e.kind == "rendered" else ()
+            upstream = {u: units[(u, eid)].key for u in s.upstream}
+            ug = tuple(user.get(eid, ())) if s.uses_user_grasps else ()
+            so = tuple((oid, *(units[(st, oid)].key for st in s.scene_stages))
+                       for oid in e.object_ids) if s.scene_stages and e.kind == "rendered" else ()
             key = digest({
                 "stage": s.name, "version": s.version,
                 "schema": [schemas.DATASETS[o].version for o in s.outputs],
                 "params": params[s.name], "seed": seed,
-                "inputs": upstream if s.inputs else entry_fp,
+                "inputs": upstream if s.upstream else entry_fp,
                 "user_grasps": ug, "scene_objects": so,
                 "gripper": gripper if s.uses_gripper else None,
             })

@@ -27,11 +27,13 @@ import pyarrow as pa
 
 from graspforge import __version__, schemas
 
+from graspforge.hashing import digest
+
 from .catalog import read_catalog
 from .dataset_stages import dask_map, run_dataset_stages
 from .execute import run_batch
-from .hashing import digest
 from .plan import Plan, QuarantineRow, make_plan, params_record
+from .registry import stages as declared_stages
 from .store import Store, StoreError
 
 __all__ = ["RunOptions", "RunResult", "run_pipeline", "connect", "package_versions", "StoreLocked"]
@@ -186,29 +188,11 @@ def _lock(store: Store) -> Iterator[None]:
 
 
 def _warm_up() -> None:
-    """Import the stages and touch embree and fcl once in a worker, so the first unit of each
-    stage does not pay for library start-up (counted as cluster start, not compute)."""
-    import fcl
-    import trimesh
-
-    from graspforge.stages.common.geometry import cast_first, intersector
-
-    from .registry import stages
-
-    stages()  # imports every stage module once
-
-    box = trimesh.creation.box(extents=(0.05, 0.05, 0.05))
-    cast_first(intersector(box), [[0.0, 0.0, -1.0]], [[0.0, 0.0, 1.0]])
-    # an open box through the objects stage: repair, hole filling and body counting import lazily
-    from graspforge.stages.mesh.objects import ObjectParams, prepare_object
-
-    open_box = trimesh.Trimesh(box.vertices, box.faces[:-1], process=False)
-    data = trimesh.exchange.obj.export_obj(open_box).encode()
-    prepare_object(data, "obj", object_id="warm-up", source="", path="", units="m", params=ObjectParams())
-    bvh = fcl.BVHModel()
-    bvh.beginModel(len(box.vertices), len(box.faces))
-    bvh.addSubModel(box.vertices, box.faces)
-    bvh.endModel()
+    """Import every stage and run each declared ``warm_up`` once in a worker, so the first
+    unit of a stage does not pay for library start-up (counted as cluster start, not compute)."""
+    for s in declared_stages().values():
+        if s.warm_up is not None:
+            s.warm_up()
 
 
 def _peak_rss_mib() -> float:
@@ -262,22 +246,22 @@ def _execute(plan: Plan, store: Store, client: Any, opts: RunOptions) -> dict[st
     futures: dict[tuple[str, int], Any] = {}
     stage_of: dict[Any, str] = {}
     known = {s.name for s in plan.stages}
-    stage_params = plan.params
     for s in plan.stages:
+        # the stage's own params and those of the stages its ParamsOf inputs name
+        params = {n: plan.params[n] for n in (s.name, *s.upstream) if n in plan.params}
         for b, batch in enumerate(batches[s.per]):
             units = [plan.missing[(s.name, e)] for e in batch if (s.name, e) in plan.missing]
             units = [u for u in units if not _known_blocked(store, plan, u)]
             if not units:
                 continue
-            deps = [futures[(u, b)] for u in s.inputs if u in known and (u, b) in futures]
-            if s.scene_objects and any(u.scene_objects for u in units):
-                deps += [f for (st, _), f in futures.items() if st in ("objects", "poses")]
+            deps = [futures[(u, b)] for u in s.upstream if u in known and (u, b) in futures]
+            if s.scene_stages and any(u.scene_objects for u in units):
+                deps += [f for (st, _), f in futures.items() if st in s.scene_stages]
             needed = {u.entry_id for u in units}
             fut = client.submit(run_batch, s.name, units, {e: plan.entries[e] for e in needed},
-                                plan.params[s.name], plan.seed, str(store.root),
+                                params, plan.seed, str(store.root),
                                 {e: plan.fingerprints[e] for e in needed}, plan.grasp_sources,
                                 *deps, gripper=plan.gripper if s.uses_gripper else None,
-                                stage_params=stage_params if s.name in ("replicas", "frame_diagnostics") else None,
                                 key=f"{s.name}-b{b}-{digest([u.key for u in units])[:12]}",
                                 pure=False, retries=2)
             futures[(s.name, b)] = fut
@@ -308,14 +292,14 @@ def _known_blocked(store: Store, plan: Plan, unit) -> bool:
     return False
 
 
-def _commit_datasets(plan: Plan, store: Store) -> tuple[dict[str, dict], list[dict], list[str]]:
+def _commit_datasets(plan: Plan, store: Store) -> tuple[dict[str, dict], list[dict], dict[str, list[str]]]:
     """Assemble each output dataset from its units (sorted by entry) and the quarantine table.
 
-    Also returns the objects that are usable but yielded no grasp (too wide for the gripper,
-    or thin walls under the first-exit rule): not bad input, but worth telling the user."""
+    Also returns, for each stage that declares an ``empty_note``, the entries whose unit is
+    usable but holds no rows (an object no grasp fits): not bad input, but worth telling."""
     out: dict[str, dict] = {}
     quarantine: list[QuarantineRow] = list(plan.quarantine)
-    empty: list[str] = []
+    empty: dict[str, list[str]] = {s.empty_note.key: [] for s in plan.stages if s.empty_note}
     for s in plan.stages:
         ok: list[tuple[str, str]] = []
         eids = plan.entries_of(s)
@@ -326,8 +310,8 @@ def _commit_datasets(plan: Plan, store: Store) -> tuple[dict[str, dict], list[di
                 continue  # blocked by an upstream quarantine
             if m["status"] == "ok":
                 ok.append((eid, unit.key))
-                if s.name == "grasps" and m.get("rows") == 0:
-                    empty.append(eid)
+                if s.empty_note is not None and m.get("rows") == 0:
+                    empty[s.empty_note.key].append(eid)
             else:
                 quarantine.append(QuarantineRow(entry=f"{plan.entries[eid].source}/{eid}",
                                                 source=plan.entries[eid].source, stage=s.name,
@@ -336,7 +320,7 @@ def _commit_datasets(plan: Plan, store: Store) -> tuple[dict[str, dict], list[di
         for name in s.outputs:
             spec = schemas.DATASETS[name]
             version = digest({"dataset": name, "schema": spec.version, "units": ok})[:20]
-            out[name] = _assemble(store, s.name, spec, version, ok)
+            out[name] = _assemble(store, s.name, spec, version, ok, plan.params[s.name])
             out[name]["schema_version"] = spec.version
     q = schemas.QUARANTINE
     rows = sorted({(r.entry, r.source, r.stage, r.reason, r.path, r.fingerprint) for r in quarantine})
@@ -464,7 +448,7 @@ def _unit_arrays(store: Store, stage: str, spec: schemas.DatasetSpec,
 
 
 def _assemble(store: Store, stage: str, spec: schemas.DatasetSpec, version: str,
-              ok: list[tuple[str, str]]) -> dict[str, Any]:
+              ok: list[tuple[str, str]], params: Any = None) -> dict[str, Any]:
     """One dataset version from the ok units ``(entry_id, key)`` of a stage, in entry order.
 
     Unchanged units' rows come from the committed version of the dataset where it records
@@ -473,7 +457,7 @@ def _assemble(store: Store, stage: str, spec: schemas.DatasetSpec, version: str,
     depend only on the rows, which a unit's key fixes."""
     exists = store.version_exists(spec.name, spec.major, version)  # then nothing is read
     if spec.format == "parquet":
-        schema = schemas.descriptors_schema() if spec.name == "descriptors" else spec.schema
+        schema = spec.table_schema(params)
         tables = [] if exists else _unit_tables(store, stage, spec, ok)
         info = store.commit_table(spec.name, spec.major, version, tables, schema)
         if not exists:
@@ -641,34 +625,6 @@ def _ok_markers(plan: Plan, store: Store, stage: str) -> list[dict]:
     return [dict(m, entry_id=e) for e, m in zip(eids, ms) if m is not None and m["status"] == "ok"]
 
 
-def _latency_notes(plan: Plan, store: Store, ds_stats: dict[str, dict]) -> dict[str, Any]:
-    """Measured latencies for the report: per scene, descriptor time (the descriptors unit's own
-    seconds) plus the final forest's scoring time; per grasp, PFC prediction vs labelling."""
-    out: dict[str, Any] = {}
-    forest = ds_stats.get("forest", {}).get("info", {})
-    per_scene = forest.get("forest_seconds_per_scene")
-    if per_scene:
-        markers = {m["entry_id"]: m for m in _ok_markers(plan, store, "descriptors")}
-        groups = forest.get("groups_needed")  # descriptor groups of the frozen feature set
-        scenes = {}
-        for f, s in sorted(per_scene.items()):
-            m = markers.get(f, {})
-            row = {"features_s": float(m.get("seconds", float("nan"))), "forest_s": float(s)}
-            if groups is not None and m.get("own_seconds") and m.get("prep_seconds"):
-                from graspforge.stages.scene.descriptors import GROUP_PREPS
-
-                preps = {q for g in groups for q in GROUP_PREPS[g]}
-                row["features_selected_s"] = float(sum(m["own_seconds"][g] for g in groups)
-                                                   + sum(m["prep_seconds"][q] for q in preps))
-            scenes[f] = row
-        out["latency"] = {"scene_seconds": scenes, "groups_needed": groups}
-    pfc = ds_stats.get("pfc_forest", {}).get("info", {})
-    if "predict_ms_per_grasp" in pfc:
-        out["pfc_timing"] = {k: pfc[k] for k in ("predict_ms_per_grasp", "label_ms_per_grasp",
-                                                   "n_trees") if k in pfc}
-    return out
-
-
 def run_pipeline(catalog_path: str | Path, store_root: str | Path, opts: RunOptions | None = None,
                  echo=print) -> RunResult:
     """Run the DAG on a catalog into a store; see :mod:`graspforge.pipeline.runner`."""
@@ -697,10 +653,10 @@ def run_pipeline(catalog_path: str | Path, store_root: str | Path, opts: RunOpti
             exec_seconds = time.perf_counter() - t_exec
             t_commit = time.perf_counter()
             phase["what"] = "committing the datasets"
-            datasets, quarantine, no_grasps = _commit_datasets(plan, store)
+            datasets, quarantine, no_rows = _commit_datasets(plan, store)
             commit_seconds = time.perf_counter() - t_commit
             t_ds = time.perf_counter()
-            ds_outputs, ds_stats = run_dataset_stages(
+            ds_outputs, ds_stats, ds_notes = run_dataset_stages(
                 plan.dataset_stages, plan.dataset_params, opts.seed, store, datasets,
                 lambda st: (phase.update(what=f"running the dataset stage {st!r}"), cluster.map_for(st))[1],
                 lambda st: _ok_markers(plan, store, st), echo=echo)
@@ -728,13 +684,13 @@ def run_pipeline(catalog_path: str | Path, store_root: str | Path, opts: RunOpti
                        for eid, e in plan.entries.items()},
             "grasp_sources": {n: s.rel_path for n, s in plan.grasp_sources.items()},
             "outputs": datasets, "quarantine": quarantine, "cluster": cluster_info,
-            "objects_without_grasps": no_grasps,
+            **no_rows,
             "timings": {"plan_s": plan_seconds, "execute_s": exec_seconds,
                         "compute_s": compute_seconds,  # from cluster up to the last task
                         "commit_s": commit_seconds, "dataset_stages_s": dataset_seconds,
                         "total_s": time.perf_counter() - t_start},
             "committed": changed,
-            **_latency_notes(plan, store, ds_stats),
+            **ds_notes,
         }
         refuse = opts.strict and bool(quarantine)
         manifest["committed"] = changed and not refuse

@@ -11,7 +11,8 @@ arrays aligned row for row with a table.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable
 
 import pyarrow as pa
 
@@ -41,6 +42,7 @@ __all__ = [
     "ACCEPTANCE",
     "FEATURE_SELECTION",
     "SUBSET_CURVE",
+    "RECTANGLES",
     "DATASETS",
     "descriptors_schema",
     "disc_size",
@@ -51,12 +53,24 @@ VEC3 = pa.list_(pa.float64(), 3)
 
 @dataclass(frozen=True)
 class ArraySpec:
-    """One Zarr array of an array dataset: dtype and trailing shape (rows are axis 0)."""
+    """One Zarr array of an array dataset: dtype and trailing shape (rows are axis 0).
+
+    A shape entry may name a field of the producing stage's params (``"size_px"``): the
+    shape then follows the params (:meth:`DatasetSpec.resolved`)."""
 
     name: str
     dtype: str
-    shape: tuple[int, ...]
+    shape: tuple[int | str, ...]
     description: str
+
+    def resolved(self, params: Any = None) -> "ArraySpec":
+        """The spec with every named dimension taken from ``params`` (or the field's default
+        when no params are given)."""
+        if all(isinstance(d, int) for d in self.shape):
+            return self
+        dims = tuple(d if isinstance(d, int) else int(getattr(params, d) if params is not None
+                                                          else _param_default(d)) for d in self.shape)
+        return replace(self, shape=dims)
 
 
 @dataclass(frozen=True)
@@ -77,6 +91,10 @@ class DatasetSpec:
         Zarr arrays (empty for tables).
     aligned_with : str or None
         Table whose row order the arrays follow.
+    schema_from : callable, optional
+        ``schema_from(params)`` -> the table's schema where it depends on the producing stage's
+        params or a registry (``params`` may be None: the defaults); ``schema`` is then the
+        default one.
     """
 
     name: str
@@ -86,10 +104,19 @@ class DatasetSpec:
     description: str
     arrays: tuple[ArraySpec, ...] = field(default=())
     aligned_with: str | None = None
+    schema_from: Callable[[Any], pa.Schema] | None = None
 
     @property
     def major(self) -> int:
         return int(self.version.split(".")[0])
+
+    def table_schema(self, params: Any = None) -> pa.Schema:
+        """The table's schema for the producing stage's ``params`` (None: the defaults)."""
+        return self.schema_from(params) if self.schema_from is not None else self.schema
+
+    def resolved(self, params: Any = None) -> "DatasetSpec":
+        """The spec with array shapes taken from the producing stage's ``params``."""
+        return replace(self, arrays=tuple(a.resolved(params) for a in self.arrays))
 
     def empty(self) -> pa.Table:
         return self.schema.empty_table()
@@ -186,22 +213,26 @@ PATCHES = DatasetSpec(
     description="Local surface patch pairs at both contacts (METHODS A4), row-aligned with grasps.",
     schema=pa.schema([("grasp_id", pa.int64()), ("object_id", pa.string())]),
     arrays=(
-        ArraySpec("depth", "float32", (2, 15, 15),
+        ArraySpec("depth", "float32", (2, "size_px", "size_px"),
                   "signed offset of the surface from the contact plane along the closing "
                   "direction, m (positive = into the object); misses hold the sentinel"),
-        ArraySpec("mask", "bool", (2, 15, 15), "True where the pixel's ray hit the surface"),
+        ArraySpec("mask", "bool", (2, "size_px", "size_px"), "True where the pixel's ray hit the surface"),
     ),
     aligned_with="grasps",
 )
 
-_N_DISC = disc_size()
+def _param_default(name: str) -> Any:
+    """Default of a params field that a schema names (the patch stages' ``size_px``)."""
+    from graspforge.stages.mesh.patches import PatchParams
 
-PATCH_PAIRS = DatasetSpec(
-    name="patch_pairs",
-    version="1.0",
-    format="parquet",
-    description="Per-grasp feature table for training: geometry, disc features, labels (METHODS A4).",
-    schema=pa.schema(
+    return getattr(PatchParams(), name)
+
+
+def _patch_pairs_schema(params: Any = None) -> pa.Schema:
+    """patch_pairs columns; the disc feature lists hold one value per patch pixel inside the
+    inscribed disc, so their length follows ``size_px`` of the patch params."""
+    n_disc = disc_size(int(params.size_px) if params is not None else 15)
+    return pa.schema(
         [
             ("grasp_id", pa.int64()),
             ("object_id", pa.string()),
@@ -215,8 +246,8 @@ PATCH_PAIRS = DatasetSpec(
             ("width", pa.float64()),
             ("antipodality", pa.float64()),
             ("com_distance", pa.float64()),  # |grasp centre - centre of mass|, m
-            ("d1", pa.list_(pa.float32(), _N_DISC)),  # inscribed-disc depths at contact 1, m
-            ("d2", pa.list_(pa.float32(), _N_DISC)),
+            ("d1", pa.list_(pa.float32(), n_disc)),  # inscribed-disc depths at contact 1, m
+            ("d2", pa.list_(pa.float32(), n_disc)),
             ("d1_hit_fraction", pa.float64()),
             ("d2_hit_fraction", pa.float64()),
             ("profile", pa.string()),
@@ -225,7 +256,16 @@ PATCH_PAIRS = DatasetSpec(
             ("pfc", pa.float64()),
             ("pfc_mean", pa.float64()),
         ]
-    ),
+    )
+
+
+PATCH_PAIRS = DatasetSpec(
+    name="patch_pairs",
+    version="1.0",
+    format="parquet",
+    description="Per-grasp feature table for training: geometry, disc features, labels (METHODS A4).",
+    schema=_patch_pairs_schema(),
+    schema_from=_patch_pairs_schema,
 )
 
 QUARANTINE = DatasetSpec(
@@ -359,6 +399,7 @@ DESCRIPTORS = DatasetSpec(
     format="parquet",
     description="Nominal descriptors per candidate: one float32 column per registry entry (METHODS B3).",
     schema=pa.schema([("candidate_id", pa.int64()), ("frame_id", pa.string())]),
+    schema_from=lambda params=None: descriptors_schema(),
 )
 
 REPLICAS = DatasetSpec(
@@ -598,11 +639,28 @@ SUBSET_CURVE = DatasetSpec(
     ),
 )
 
+RECTANGLES = DatasetSpec(
+    name="rectangles",
+    version="1.0",
+    format="parquet",
+    description="Labelled candidates of rendered scenes as grasp rectangles, pixels (METHODS G1).",
+    schema=pa.schema(
+        [
+            ("candidate_id", pa.int64()),
+            ("frame_id", pa.string()),
+            # (x0, y0, ..., x3, y3): corner 0 -> 1 along the closing direction (the opening),
+            # 1 -> 2 across a jaw; x = column, y = row
+            ("corners", pa.list_(pa.float64(), 8)),
+            ("positive", pa.bool_()),  # feasible: robust, collision-free and reachable
+        ]
+    ),
+)
+
 DATASETS: dict[str, DatasetSpec] = {
     s.name: s for s in (OBJECTS, GRASPS, ROBUSTNESS, PATCHES, PATCH_PAIRS, QUARANTINE, STABLE_POSES, FRAMES,
                         CANDIDATES, FRAME_DIAGNOSTICS, DESCRIPTORS, REPLICAS, REPLICA_PARAMS, CANDIDATE_LABELS,
                         PFC_PREDICTIONS, SCENE_PREDICTIONS, REPLICA_PREDICTIONS, METRICS, COMPARISONS,
-                        ACCEPTANCE, FEATURE_SELECTION, SUBSET_CURVE)
+                        ACCEPTANCE, FEATURE_SELECTION, SUBSET_CURVE, RECTANGLES)
 }
 
 

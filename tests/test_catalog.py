@@ -123,7 +123,10 @@ import sys  # noqa: E402
 import numpy as np  # noqa: E402
 from PIL import Image  # noqa: E402
 
-from graspforge.pipeline.registry import UnitContext, _frames, build_params, stages  # noqa: E402
+from graspforge.hashing import digest, sha256_file  # noqa: E402
+from graspforge.pipeline.execute import EntryFiles  # noqa: E402
+from graspforge.pipeline.params import build_params  # noqa: E402
+from graspforge.stages.scene import frames  # noqa: E402
 from tests.helpers import SHARED  # noqa: E402
 
 GN = SHARED / "captures" / "graspnet_example"
@@ -197,15 +200,16 @@ def test_capture_keys_become_roles_paths_and_cache_keyed_settings(tmp_path):
     assert rows[0]["roles"] == ["color", "depth", "masks"] and '"polygon"' in rows[0]["workspace"]
 
 
-def test_the_frames_adapter_reads_every_role(tmp_path):
+def test_the_frames_stage_reads_every_role(tmp_path):
     _capture_tree(tmp_path)
     spec = read_catalog(_write(tmp_path, {"sources": _sources()}))
     fr = {e.source: e for e in spec.frames}
     seen = {}
-    params = build_params(stages()["frames"], {})
+    params = build_params(frames.STAGE.params, {}, "frames")
     for name in ("gn", "bins", "rs"):
-        out = _frames(UnitContext(entry=fr[name], params=params, rng=np.random.default_rng(0),
-                                  fingerprint="x", load_table=None, load_arrays=None))
+        e = fr[name]
+        files = EntryFiles(e, digest([sha256_file(p) for p in e.paths]))
+        out = frames.run(e, files, {}, {}, params=params, rng=np.random.default_rng(0))
         seen[name] = (out.table.to_pylist()[0], out.arrays)
     row, arrays = seen["gn"]
     assert row["workspace_source"] == "mask" and row["pose_source"] == "support"

@@ -7,6 +7,8 @@ import shutil
 
 import numpy as np
 import pytest
+
+from graspforge.pipeline.params import build_params
 import yaml
 
 from graspforge.pipeline.catalog import Catalog
@@ -19,7 +21,7 @@ from graspforge.stages.models.forest import SceneForestParams, _filled, feature_
 from tests.helpers import dataset_files, ycb
 
 OBJECTS = ["011_banana", "055_baseball", "061_foam_brick", "005_tomato_soup_can"]
-FOREST = {"n_trees": 16, "trees_per_task": 8, "n_folds": 4, "ablations": ["no_balancing"]}
+FOREST = {"model": {"n_trees": 16}, "trees_per_task": 8, "n_folds": 4, "ablations": ["no_balancing"]}
 SCREEN = {"n_folds": 4, "n_inner": 2, "n_trees": 12, "trees_per_task": 12, "n_repeats": 2,
           "k_grid": [4, 8, 16, 32],
           "variants": ["no_stability", "marginal", "no_latency", "impurity_ranked", "permutation_ranked"]}
@@ -133,7 +135,7 @@ def _recording_map(log):
 def test_no_held_out_scene_reaches_fitting(run2):
     _, store_root, _ = run2
     desc, labels = _read(store_root, "descriptors"), _read(store_root, "candidate_labels")
-    params = SceneForestParams(**FOREST)
+    params = build_params(SceneForestParams, FOREST, "forest")
     log: list = []
     res = scene_forest(desc, labels, None, params=params, seed=7, map=_recording_map(log))
     data = feature_matrix(desc, labels)
@@ -211,23 +213,20 @@ def test_stages_without_enough_data_are_skipped_with_a_reason(tmp_path, cluster1
 def test_screening_of_a_fold_never_sees_its_held_out_scenes(run2):
     """Scramble the descriptors of one outer fold's test scenes: that fold's selection (and its
     provenance numbers) must not move; the frozen set, screened on all rows, may."""
-    from graspforge.pipeline.dataset_stages import DatasetContext, _screening
-    from graspforge.stages.models.screening import ScreeningParams
+    from graspforge.stages.models import screening
     from graspforge.stages.models.splits import group_folds
 
     _, store_root, _ = run2
     store = Store(store_root)
     cur = store.current()["datasets"]
     desc, labels = _read(store_root, "descriptors"), _read(store_root, "candidate_labels")
-    params = ScreeningParams(**{k: tuple(v) if isinstance(v, list) else v for k, v in SCREEN.items()})
+    params = build_params(screening.STAGE.params, SCREEN, "screening")
+    replicas = store.read_dataset("replicas", cur["replicas"])
 
     def screen(descriptors):
-        ctx = DatasetContext(params=params, seed=11, split_seed=5,
-                             read=lambda n: descriptors if n == "descriptors" else
-                             (labels if n == "candidate_labels" else store.read_dataset(n, cur[n])),
-                             has=lambda n: n in ("descriptors", "candidate_labels", "replicas"),
-                             map=serial_map, store=store, unit_markers=lambda st: [])
-        return _screening(ctx).tables["feature_selection"].to_pandas()
+        out = screening.run(descriptors, labels, replicas, params=params, seed=11, split_seed=5,
+                            map=serial_map)
+        return out.tables["feature_selection"].to_pandas()
 
     base = screen(desc)
     frames = np.asarray(labels["frame_id"].to_pylist())
@@ -251,7 +250,7 @@ def test_report_of_the_real_run_renders_every_figure_in_chromium(run2):
     every figure renders in headless Chromium, and the page logs nothing."""
     import re
 
-    from graspforge.pipeline.report import build_report
+    from graspforge.report.html import build_report
     from tests.browser import render_in_chromium
 
     _, store_root, result = run2

@@ -1,6 +1,7 @@
 """Balanced, calibrated forest (stages/models/balanced_forest.py): hand-counted leaves and OOB weights, fast vs
 reference predictor, calibration, bootstrap balance, determinism, artifacts."""
 import hashlib
+import io
 import json
 
 import numpy as np
@@ -19,12 +20,12 @@ from graspforge.stages.models.balanced_forest import (
     fit_forest,
     fit_tree,
     fit_tree_on_sample,
-    load_forest,
+    forest_from_files,
     predict_calibrated,
     predict_one_fast,
     predict_proba_fast,
     predict_proba_reference,
-    save_forest,
+    forest_files,
 )
 
 # --- a hand-made 8-row dataset, one feature, stumps with fixed bootstrap counts --------------
@@ -295,7 +296,7 @@ def test_beats_chance_and_calibrated_in_unit_interval():
 # --- artifacts -----------------------------------------------------------------------------
 
 
-def test_artifacts_round_trip_without_pickle(tmp_path):
+def test_artifacts_round_trip_without_pickle():
     X, y, hard = _random_problem(4, n=700)
     params = ForestParams(n_trees=6, max_depth=9)
     forest = fit_forest(X[:500], y[:500], hard[:500], params=params,
@@ -303,17 +304,16 @@ def test_artifacts_round_trip_without_pickle(tmp_path):
     forest = calibrate_forest(forest, X[500:], y[500:])
     names = [f"d{i}" for i in range(X.shape[1])]
     sel = np.array([3, 9, 11, 20, 21, 40, 41])
-    meta = save_forest(tmp_path / "m", forest, feature_names=names, selected_indices=sel,
-                       seed=2, params=params)
+    files = forest_files(forest, feature_names=names, selected_indices=sel, seed=2, params=params)
+    assert list(files)[-1] == "forest.json"  # written last by the engine
+    meta = json.loads(files["forest.json"])
     for f in ("forest.npz", "calibration.npz"):
-        digest = hashlib.sha256((tmp_path / "m" / f).read_bytes()).hexdigest()
-        assert meta["files"][f] == digest
-        with np.load(tmp_path / "m" / f, allow_pickle=False) as z:
+        assert meta["files"][f] == hashlib.sha256(files[f]).hexdigest()
+        with np.load(io.BytesIO(files[f]), allow_pickle=False) as z:
             assert all(z[k].dtype != object for k in z.files)
-    on_disk = json.loads((tmp_path / "m" / "forest.json").read_text())
-    assert on_disk["thresholds"] == {"tau_p": 0.72, "tau_c_m": 0.008, "tau_r": 0.0}
-    assert on_disk["selected_indices"] == sel.tolist() and on_disk["feature_names"] == names
-    art = load_forest(tmp_path / "m")
+    assert meta["thresholds"] == {"tau_p": 0.72, "tau_c_m": 0.008, "tau_r": 0.0}
+    assert meta["selected_indices"] == sel.tolist() and meta["feature_names"] == names
+    art = forest_from_files(files)
     assert art.forest.params == params and art.seed == 2
     np.testing.assert_array_equal(art.selected_indices, sel)
     Xq = np.random.default_rng(9).normal(size=(100, X.shape[1]))
@@ -321,21 +321,22 @@ def test_artifacts_round_trip_without_pickle(tmp_path):
                                   predict_calibrated(forest, Xq))
     assert all(predict_one_fast(art.forest.arrays, x) == predict_one_fast(forest.arrays, x)
                for x in Xq[:10])
-    # Saving the same forest again writes the same bytes.
-    save_forest(tmp_path / "m2", forest, feature_names=names, selected_indices=sel, seed=2)
-    assert ((tmp_path / "m" / "forest.npz").read_bytes()
-            == (tmp_path / "m2" / "forest.npz").read_bytes())
+    # The same forest gives the same bytes.
+    again = forest_files(forest, feature_names=names, selected_indices=sel, seed=2)
+    assert again == files
 
 
-def test_corrupted_artifact_is_refused(tmp_path):
+def test_corrupted_artifact_is_refused():
     X, y, hard = _random_problem(5, n=300)
     forest = fit_forest(X, y, hard, params=ForestParams(n_trees=2, max_depth=4),
                         rng=np.random.default_rng(0))
-    save_forest(tmp_path, forest, feature_names=[str(i) for i in range(7)],
-                selected_indices=range(7), seed=0)
-    p = tmp_path / "forest.npz"
-    data = bytearray(p.read_bytes())
+    files = forest_files(forest, feature_names=[str(i) for i in range(7)],
+                         selected_indices=range(7), seed=0)
+    data = bytearray(files["forest.npz"])
     data[len(data) // 2] ^= 0xFF
-    p.write_bytes(bytes(data))
+    files["forest.npz"] = bytes(data)
     with pytest.raises(ArtifactChecksumError, match="sha256"):
-        load_forest(tmp_path)
+        forest_from_files(files)
+    del files["calibration.npz"]
+    with pytest.raises(ValueError, match="missing calibration.npz"):
+        forest_from_files(files)

@@ -22,7 +22,7 @@ import yaml
 
 from graspforge import schemas
 from graspforge.pipeline.catalog import Catalog
-from graspforge.pipeline.report import build_report, candidate_segments, select_gallery_frames
+from graspforge.report.html import build_report, candidate_segments, select_gallery_frames
 from graspforge.pipeline.runner import RunOptions, run_pipeline
 from graspforge.pipeline.store import Store
 from tests.browser import render_in_chromium

@@ -24,7 +24,7 @@ from tests.test_dataset_stages import _catalog
 NOTEBOOKS = sorted((REPO / "notebooks").glob("*.ipynb"))
 # the model-stage catalog of test_dataset_stages, trimmed: no screening variants or forest
 # ablations, fewer baselines and trees (the notebooks need every dataset, not every model)
-TRIM = {"forest": {"n_trees": 12, "trees_per_task": 12, "n_folds": 4, "ablations": [],
+TRIM = {"forest": {"model": {"n_trees": 12}, "trees_per_task": 12, "n_folds": 4, "ablations": [],
                    "baselines": ["logistic", "sklearn_rf"]},
         "screening": {"variants": [], "n_trees": 8, "trees_per_task": 8, "k_grid": [4, 8, 16]},
         "evaluation": {"n_resamples": 100}}

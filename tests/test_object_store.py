@@ -163,7 +163,7 @@ def test_catalog_and_query_read_the_s3_store_and_refuse_writes(both):
     # status (the plan) and the report read the S3 store; the report is one PUT beside the manifest
     from graspforge.pipeline.catalog import read_catalog
     from graspforge.pipeline.plan import entry_changes, make_plan
-    from graspforge.pipeline.report import build_report
+    from graspforge.report.html import build_report
 
     plan = make_plan(read_catalog(both[0]), store, seed=0)
     assert not plan.missing and entry_changes(plan, store)["run"] == store.current()["committed_by"]

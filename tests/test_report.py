@@ -13,7 +13,7 @@ import pyarrow as pa
 import pytest
 
 from graspforge import schemas
-from graspforge.pipeline.report import ReportError, build_report
+from graspforge.report.html import ReportError, build_report
 from graspforge.pipeline.store import Store
 from tests.browser import render_in_chromium
 
@@ -260,7 +260,7 @@ def test_browser_helper_detects_console_errors_and_exceptions(tmp_path):
 
 
 def test_browser_helper_clean_page_is_silent_and_broken_image_is_counted(tmp_path):
-    from graspforge.pipeline.report import _SCRIPT
+    from graspforge.report.html import _SCRIPT
 
     page = tmp_path / "img.html"
     page.write_text('<!DOCTYPE html><html><body><img alt="bad" src="data:image/png;base64,AAAA">'

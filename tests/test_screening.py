@@ -62,13 +62,13 @@ def test_sign_flipping_feature_has_low_stability():
 
 
 def test_stability_row_chunks_do_not_change_the_result(monkeypatch):
-    from graspforge.stages.models import stability as screening
+    from graspforge.stages.models import stability as stability_module
 
     rng = np.random.default_rng(1)
     reps = rng.normal(1.0, 0.3, size=(50, 5, 3))
     reps[rng.random(reps.shape) < 0.1] = np.nan
     whole = stability(reps, eps=[0.1, 0.1, 0.1])
-    monkeypatch.setattr(screening, "_STABILITY_CHUNK", 7 * 5 * 3)        # 7-row chunks
+    monkeypatch.setattr(stability_module, "_STABILITY_CHUNK", 7 * 5 * 3)        # 7-row chunks
     assert np.array_equal(stability(reps, eps=[0.1, 0.1, 0.1]), whole)
 
 

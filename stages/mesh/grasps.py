@@ -443,3 +443,31 @@ def grasps_from_user(mesh: trimesh.Trimesh, table_: pa.Table, *, object_id: str,
     return _grasp_table(object_id, origin, np.arange(g, dtype=np.int64), center_out, axis,
                         approach, width, ct.c1, ct.c2, ct.n1, ct.n2, params.friction,
                         approach_index, n_free)
+
+
+# -- the stage ---------------------------------------------------------------------------------
+def run(entry, mesh, user_grasps, *, params: GraspParams, rng):
+    """The ``grasps`` stage: sampled antipodal pairs (if the entry samples) and user grasps."""
+    parts = []
+    if entry.sample_grasps:
+        parts.append(sample_grasps(mesh, object_id=entry.entry_id, params=params, rng=rng))
+    for origin, t in user_grasps:
+        parts.append(grasps_from_user(mesh, t, object_id=entry.entry_id, origin=origin, params=params))
+    return pa.concat_tables(parts) if parts else GRASPS.empty()
+
+
+def _declare():
+    from graspforge.stage import Entry, Loaded, Note, Rng, Stage, UserGrasps
+
+    return Stage("grasps", run, per="object",
+                 inputs={"entry": Entry(), "mesh": Loaded("objects"), "user_grasps": UserGrasps(),
+                         "rng": Rng()},
+                 outputs=("grasps",), params=GraspParams, version=1,
+                 empty_note=Note("objects_without_grasps",
+                                 "{n} object(s) without a grasp: {entries} (wider than the gripper "
+                                 "opening everywhere, or thin walls under the first-exit rule: "
+                                 "try --set grasps.contact_rule=outermost)"),
+                 description="antipodal contact pairs sampled on the mesh, plus user grasps (METHODS A2)")
+
+
+STAGE = _declare()

@@ -463,3 +463,59 @@ def mesh_from_arrays(vertices: np.ndarray, faces: np.ndarray) -> trimesh.Trimesh
     """Rebuild a mesh from :func:`mesh_arrays` output, bit-identically (``process=False``)."""
     return trimesh.Trimesh(np.asarray(vertices, dtype=np.float64),
                            np.asarray(faces, dtype=np.int64), process=False)
+
+
+# -- the stage ---------------------------------------------------------------------------------
+def run(entry, files, *, params: ObjectParams):
+    """The ``objects`` stage: prepare one mesh file (refused unread beyond ``max_file_mb``)."""
+    import pyarrow as pa
+
+    from graspforge import schemas
+    from graspforge.stage import UnitOutput
+
+    size_mb = files.sizes["mesh"] / 2**20
+    if size_mb > params.max_file_mb:  # refused unread: a multi-GB file costs nothing
+        raise BadInput(f"{entry.rel_path} is {size_mb:.0f} MiB, more than objects.max_file_mb="
+                       f"{params.max_file_mb:g}: decimate the mesh or raise the limit")
+    data = files.read()["mesh"]
+    prep = prepare_object(data, entry.file_type, object_id=entry.entry_id, source=entry.source,
+                          path=entry.rel_path, units=entry.units, scale=entry.extra_scale,
+                          mass_kg=entry.mass_kg, params=params)
+    v, f = mesh_arrays(prep.mesh)
+    return UnitOutput(table=pa.Table.from_pylist([prep.row], schema=schemas.OBJECTS.schema),
+                      arrays={"vertices": v, "faces": f})
+
+
+def _load(table, arrays) -> trimesh.Trimesh:
+    return mesh_from_arrays(arrays["vertices"], arrays["faces"])
+
+
+def _warm_up() -> None:
+    """Touch embree, fcl and the repair path once, so a worker's first unit does not pay for
+    library start-up (counted as cluster start, not compute)."""
+    import fcl
+
+    from graspforge.stages.common.geometry import cast_first, intersector
+
+    box = trimesh.creation.box(extents=(0.05, 0.05, 0.05))
+    cast_first(intersector(box), [[0.0, 0.0, -1.0]], [[0.0, 0.0, 1.0]])
+    # an open box: repair, hole filling and body counting import lazily
+    open_box = trimesh.Trimesh(box.vertices, box.faces[:-1], process=False)
+    data = trimesh.exchange.obj.export_obj(open_box).encode()
+    prepare_object(data, "obj", object_id="warm-up", source="", path="", units="m", params=ObjectParams())
+    bvh = fcl.BVHModel()
+    bvh.beginModel(len(box.vertices), len(box.faces))
+    bvh.addSubModel(box.vertices, box.faces)
+    bvh.endModel()
+
+
+def _declare():
+    from graspforge.stage import Entry, EntryFiles, Stage
+
+    return Stage("objects", run, per="object", inputs={"entry": Entry(), "files": EntryFiles()},
+                 outputs=("objects",), params=ObjectParams, version=1, load=_load, load_cache=48,
+                 warm_up=_warm_up,
+                 description="parse, repair and measure one mesh file (METHODS A1)")
+
+
+STAGE = _declare()

@@ -41,12 +41,12 @@ def join_patch_pairs(obj_row: dict, grasps: pa.Table, robustness: pa.Table,
     patches : PatchArrays
         Row-aligned with ``grasps``.
     params : PatchParams
-        Must give the schema's disc size.
+        Its ``size_px`` sets the patch shape and so the length of the disc columns.
 
     Returns
     -------
     pyarrow.Table
-        :data:`graspforge.schemas.PATCH_PAIRS`, in the order of ``grasps``. ``d1``/``d2`` are the
+        :data:`graspforge.schemas.PATCH_PAIRS` (disc columns sized by ``params``), in the order of ``grasps``. ``d1``/``d2`` are the
         disc pixels (row-major) of each contact's depth patch, misses holding the sentinel;
         ``d*_hit_fraction`` is the fraction of disc pixels that hit; ``com_distance =
         |center − com|``.
@@ -54,13 +54,10 @@ def join_patch_pairs(obj_row: dict, grasps: pa.Table, robustness: pa.Table,
     Raises
     ------
     ValueError
-        If patches, labels and grasps do not align, or the disc size differs from the schema's.
+        If patches, labels and grasps do not align.
     """
-    n_disc = PATCH_PAIRS.schema.field("d1").type.list_size
-    if disc_size(params.size_px, DISC_RADIUS_PX) != n_disc:
-        raise ValueError(f"size_px={params.size_px} gives a disc of "
-                         f"{disc_size(params.size_px, DISC_RADIUS_PX)} pixels, the schema "
-                         f"holds {n_disc}")
+    schema = PATCH_PAIRS.table_schema(params)
+    n_disc = schema.field("d1").type.list_size
     g = grasps.num_rows
     gid = np.asarray(grasps.column("grasp_id").to_numpy(zero_copy_only=False), dtype=np.int64)
     if len(patches.grasp_id) != g or not np.array_equal(patches.grasp_id, gid):
@@ -107,4 +104,24 @@ def join_patch_pairs(obj_row: dict, grasps: pa.Table, robustness: pa.Table,
         "n_success": lab.column("n_success").combine_chunks(),
         "pfc": lab.column("pfc").combine_chunks(),
         "pfc_mean": lab.column("pfc_mean").combine_chunks(),
-    }, PATCH_PAIRS.schema)
+    }, schema)
+
+
+# -- the stage ---------------------------------------------------------------------------------
+def run(objects, grasps, robustness, patches, *, params: PatchParams) -> pa.Table:
+    """The ``patch_pairs`` stage: one training row per grasp (geometry, disc features, labels)."""
+    arrays = PatchArrays(grasp_id=patches["grasp_id"], depth=patches["depth"], mask=patches["mask"])
+    return join_patch_pairs(objects.to_pylist()[0], grasps, robustness, arrays, params=params)
+
+
+def _declare():
+    from graspforge.stage import Arrays, Stage, Table
+
+    return Stage("patch_pairs", run, per="object",
+                 inputs={"objects": Table("objects"), "grasps": Table("grasps"),
+                         "robustness": Table("robustness"), "patches": Arrays("patches")},
+                 outputs=("patch_pairs",), params=PatchParams, version=1,
+                 description="the grasp-level training table joining grasps, labels and patch features (METHODS A4)")
+
+
+STAGE = _declare()

@@ -138,3 +138,21 @@ def extract_patches(mesh: trimesh.Trimesh, grasps: pa.Table, *,
     depth = dep.reshape(g, 2, p, p).astype(np.float32)
     mask = hit.reshape(g, 2, p, p)
     return PatchArrays(ids, depth, mask)
+
+
+# -- the stage ---------------------------------------------------------------------------------
+def run(mesh, grasps, *, params: PatchParams) -> dict[str, np.ndarray]:
+    """The ``patches`` stage: the two contact patches of every grasp, as arrays."""
+    p = extract_patches(mesh, grasps, params=params)
+    return {"grasp_id": p.grasp_id, "depth": p.depth, "mask": p.mask}
+
+
+def _declare():
+    from graspforge.stage import Loaded, Stage, Table
+
+    return Stage("patches", run, per="object", inputs={"mesh": Loaded("objects"), "grasps": Table("grasps")},
+                 outputs=("patches",), params=PatchParams, version=1,
+                 description="local surface patches at both contacts, ray cast (METHODS A4)")
+
+
+STAGE = _declare()

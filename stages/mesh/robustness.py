@@ -466,3 +466,21 @@ def label_robustness(mesh: trimesh.Trimesh, grasps: pa.Table, *,
         "pfc": pa.array((s + 1.0) / (n + 2.0)),
         "pfc_mean": pa.array(s / float(n)),
     }, ROBUSTNESS.schema)
+
+
+# -- the stage ---------------------------------------------------------------------------------
+def run(mesh, grasps, *, params: RobustnessParams, rng):
+    """The ``robustness`` stage: the Monte-Carlo force-closure probability of every grasp."""
+    return label_robustness(mesh, grasps, params=params, rng=rng)
+
+
+def _declare():
+    from graspforge.stage import Loaded, Rng, Stage, Table
+
+    return Stage("robustness", run, per="object",
+                 inputs={"mesh": Loaded("objects"), "grasps": Table("grasps"), "rng": Rng()},
+                 outputs=("robustness",), params=RobustnessParams, version=1,
+                 description="probability of force closure under pose, friction and centre-of-mass noise (METHODS A3)")
+
+
+STAGE = _declare()

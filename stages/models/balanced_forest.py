@@ -41,20 +41,19 @@ sha256 checksums; nothing is pickled.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, replace
-from pathlib import Path
 
 import numpy as np
+
+from graspforge.hashing import sha256_hex
 
 from graspforge.stages.models.forest_arrays import (
     ForestArrays,
     read_npz,
-    sha256_file,
     traverse_batch,
     traverse_one,
-    write_npz,
+    npz_bytes,
 )
 from graspforge.stages.common.errors import BadInput
 
@@ -79,15 +78,15 @@ __all__ = [
     "fit_tree",
     "fit_tree_on_sample",
     "forest_from_trees",
-    "load_forest",
+    "forest_from_files",
     "predict_calibrated",
     "predict_one_fast",
     "predict_proba_fast",
     "predict_proba_reference",
-    "save_forest",
+    "forest_files",
 ]
 
-#: Version of the artifact layout written by :func:`save_forest`.
+#: Version of the artifact layout made by :func:`forest_files`.
 SCHEMA_VERSION = "graspforge.forest/1"
 _FOREST_NPZ, _CAL_NPZ, _META_JSON = "forest.npz", "calibration.npz", "forest.json"
 
@@ -727,7 +726,7 @@ def command_score(p_cal, c_norm, m_norm, *, params: ForestParams) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class ForestArtifact:
-    """What :func:`load_forest` returns: the predictor and the metadata saved with it."""
+    """What :func:`forest_from_files` returns: the predictor and the metadata saved with it."""
 
     forest: Forest
     feature_names: tuple[str, ...]
@@ -736,31 +735,17 @@ class ForestArtifact:
     metadata: dict
 
 
-def _atomic_write(target: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix="." + target.name + ".")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, target)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+def forest_files(forest: Forest, *, feature_names, selected_indices, seed: int,
+                 params: ForestParams | None = None) -> dict[str, bytes]:
+    """The files of a forest artifact: ``forest.npz``, ``calibration.npz`` and ``forest.json``.
 
-
-def save_forest(path_dir, forest: Forest, *, feature_names, selected_indices, seed: int,
-                params: ForestParams | None = None) -> dict:
-    """Write ``forest.npz``, ``calibration.npz`` and ``forest.json`` into ``path_dir``.
-
-    The npz files hold plain numeric arrays (written with fixed zip dates, so the same forest
-    gives the same bytes); ``forest.json`` records the schema version, feature names, selected
-    indices, thresholds, params, seed and the sha256 of each npz. Files are replaced
-    atomically, the JSON last.
+    The npz files hold plain numeric arrays (fixed zip dates, so the same forest gives the
+    same bytes); ``forest.json`` records the schema version, feature names, selected indices,
+    thresholds, params, seed and the sha256 of each npz. The engine writes them (atomically,
+    the JSON last); :func:`forest_from_files` reads them back.
 
     Parameters
     ----------
-    path_dir : path
-        Directory (created if missing).
     forest : Forest
     feature_names : sequence of str (F,)
         Names of the forest's input columns, in order.
@@ -774,7 +759,7 @@ def save_forest(path_dir, forest: Forest, *, feature_names, selected_indices, se
     Returns
     -------
     dict
-        The JSON metadata written.
+        File name -> bytes, in write order (the JSON last).
     """
     if params is not None and params != forest.params:
         raise ValueError("params differ from the params the forest was fitted with")
@@ -784,12 +769,9 @@ def save_forest(path_dir, forest: Forest, *, feature_names, selected_indices, se
     sel = np.asarray(selected_indices, dtype=np.int64).reshape(-1)
     if len(names) != a.n_features or sel.size != a.n_features:
         raise ValueError(f"feature_names and selected_indices must have {a.n_features} entries")
-    d = Path(path_dir)
-    d.mkdir(parents=True, exist_ok=True)
-    _atomic_write(d / _FOREST_NPZ, lambda p: write_npz(p, a.saved()))
     cal = forest.calibration
-    _atomic_write(d / _CAL_NPZ, lambda p: write_npz(p, {"x_thresholds": cal.x_thresholds,
-                                                        "y_thresholds": cal.y_thresholds}))
+    files = {_FOREST_NPZ: npz_bytes(a.saved()),
+             _CAL_NPZ: npz_bytes({"x_thresholds": cal.x_thresholds, "y_thresholds": cal.y_thresholds})}
     meta = {
         "schema_version": SCHEMA_VERSION,
         "feature_names": list(names),
@@ -800,11 +782,10 @@ def save_forest(path_dir, forest: Forest, *, feature_names, selected_indices, se
         "seed": int(seed),
         "n_trees": a.n_trees, "n_nodes": a.n_nodes, "n_features": a.n_features,
         "max_depth": a.max_depth,
-        "files": {_FOREST_NPZ: sha256_file(d / _FOREST_NPZ), _CAL_NPZ: sha256_file(d / _CAL_NPZ)},
+        "files": {n: sha256_hex(b) for n, b in files.items()},
     }
-    text = json.dumps(meta, indent=2, sort_keys=True)
-    _atomic_write(d / _META_JSON, lambda p: Path(p).write_text(text + "\n"))
-    return meta
+    files[_META_JSON] = (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode()
+    return files
 
 
 _FOREST_KEYS = {"feature": np.int32, "threshold": np.float64, "left": np.int32,
@@ -812,34 +793,38 @@ _FOREST_KEYS = {"feature": np.int32, "threshold": np.float64, "left": np.int32,
                 "tree_weight": np.float64, "oob_brier": np.float64, "n_oob": np.int64}
 
 
-def load_forest(path_dir) -> ForestArtifact:
-    """Load what :func:`save_forest` wrote, verifying schema and checksums (no pickle).
+def forest_from_files(files: Mapping[str, bytes], where: str = "forest artifact") -> ForestArtifact:
+    """Decode what :func:`forest_files` made, verifying schema and checksums (no pickle).
+
+    ``where`` names the artifact in error messages (its store path).
 
     Raises
     ------
     ArtifactChecksumError
         When an npz file's sha256 differs from the one in ``forest.json``.
     ValueError
-        When the schema version is unknown or the arrays are malformed.
+        When a file is missing, the schema version is unknown or the arrays are malformed.
     """
-    d = Path(path_dir)
-    meta = json.loads((d / _META_JSON).read_text())
+    missing = [n for n in (_META_JSON, _FOREST_NPZ, _CAL_NPZ) if n not in files]
+    if missing:
+        raise ValueError(f"{where}: missing {', '.join(missing)}")
+    meta = json.loads(files[_META_JSON])
     if meta.get("schema_version") != SCHEMA_VERSION:
-        raise ValueError(f"{d / _META_JSON}: schema {meta.get('schema_version')!r}, "
+        raise ValueError(f"{where}/{_META_JSON}: schema {meta.get('schema_version')!r}, "
                          f"this code reads {SCHEMA_VERSION!r}")
     for name in (_FOREST_NPZ, _CAL_NPZ):
-        got, want = sha256_file(d / name), meta["files"][name]
+        got, want = sha256_hex(files[name]), meta["files"][name]
         if got != want:
-            raise ArtifactChecksumError(f"{d / name}: sha256 {got} does not match {want} recorded "
+            raise ArtifactChecksumError(f"{where}/{name}: sha256 {got} does not match {want} recorded "
                                         f"in {_META_JSON}; the file is corrupted or was replaced")
-    raw = read_npz(d / _FOREST_NPZ)
+    raw = read_npz(files[_FOREST_NPZ])
     kw = {}
     for k, dt in _FOREST_KEYS.items():
         if k not in raw or raw[k].dtype != dt or raw[k].ndim != 1:
-            raise ValueError(f"{d / _FOREST_NPZ}: array {k!r} missing or not 1-D {np.dtype(dt)}")
+            raise ValueError(f"{where}/{_FOREST_NPZ}: array {k!r} missing or not 1-D {np.dtype(dt)}")
         kw[k] = raw[k]
     arrays = ForestArrays(n_features=int(raw["n_features"]), max_depth=int(raw["max_depth"]), **kw)
-    c = read_npz(d / _CAL_NPZ)
+    c = read_npz(files[_CAL_NPZ])
     cal = Calibration(c["x_thresholds"].astype(np.float64), c["y_thresholds"].astype(np.float64))
     params = ForestParams.from_json(meta["params"])
     return ForestArtifact(forest=Forest(arrays=arrays, params=params, calibration=cal),

@@ -541,3 +541,43 @@ def evaluate_pfc(predictions: pa.Table, *, params: EvaluationParams = Evaluation
     comp_rows = _comparison_rows("pfc", by_model, params.pfc_reference_model,
                                  params.pfc_comparison_metrics, params, seed, what, "grasp_id")
     return {"metrics": _metrics_table(metric_rows), "comparisons": _comparisons_table(comp_rows)}
+
+
+# -- the stage ---------------------------------------------------------------------------------
+def run(scene_predictions, replica_predictions, pfc_predictions, *, params: EvaluationParams, seed: int):
+    """The ``evaluation`` dataset stage: metrics with cluster-bootstrap intervals, paired
+    comparisons and the acceptance table of every model whose predictions the run has."""
+    from graspforge import schemas
+    from graspforge.stage import DatasetOutput
+
+    metrics, comparisons, acceptance = [], [], []
+    if scene_predictions is not None:
+        out = evaluate_scene(scene_predictions, replica_predictions, params=params, seed=seed)
+        metrics.append(out["metrics"])
+        comparisons.append(out["comparisons"])
+        acceptance.append(out["acceptance"])
+    if pfc_predictions is not None:
+        out = evaluate_pfc(pfc_predictions, params=params, seed=seed)
+        metrics.append(out["metrics"])
+        comparisons.append(out["comparisons"])
+
+    def cat(parts, spec):
+        return pa.concat_tables([p.cast(spec.schema) for p in parts]) if parts else spec.empty()
+
+    return DatasetOutput(tables={"metrics": cat(metrics, schemas.METRICS),
+                                 "comparisons": cat(comparisons, schemas.COMPARISONS),
+                                 "acceptance": cat(acceptance, schemas.ACCEPTANCE)})
+
+
+def _declare():
+    from graspforge.stage import Dataset, Seed, Stage
+
+    return Stage("evaluation", run, per="dataset",
+                 inputs={"scene_predictions": Dataset("scene_predictions", optional=True),
+                         "replica_predictions": Dataset("replica_predictions", optional=True),
+                         "pfc_predictions": Dataset("pfc_predictions", optional=True), "seed": Seed()},
+                 outputs=("metrics", "comparisons", "acceptance"), params=EvaluationParams, version=1,
+                 description="bootstrap intervals, Holm-corrected comparisons and acceptance of every model (METHODS E)")
+
+
+STAGE = _declare()

@@ -71,7 +71,7 @@ CONDITIONS: dict[str, tuple[str, ...]] = {
 
 @dataclass(frozen=True)
 class SceneForestParams:
-    """Parameters of the ``forest`` dataset stage (forest params as in :class:`ForestParams`).
+    """Parameters of the ``forest`` dataset stage.
 
     Attributes
     ----------
@@ -79,9 +79,10 @@ class SceneForestParams:
         Outer folds by scene (clipped to the number of scenes).
     validation_fraction : float
         Share of a training part's scenes held out to calibrate the forest.
-    n_trees, max_depth, min_samples_leaf, max_features, hard_negative_weight,
-    balanced_bootstrap, samples_per_class, class_weight, laplace, oob_weights, calibrate, tau_p, tau_c_m, tau_r :
-        The forest (METHODS D; ``tau_r`` in metres of reach margin).
+    model : ForestParams
+        The balanced forest itself (METHODS D): trees, bootstrap, calibration and the
+        acceptance thresholds (``tau_r`` in metres of reach margin). Set one field as
+        ``--set forest.model.n_trees=100`` or ``params: {forest: {model: {n_trees: 100}}}``.
     trees_per_task : int
         Trees fitted by one task (a task is ~tens of ms of work; one tree would drown the
         scheduler in overhead).
@@ -98,20 +99,7 @@ class SceneForestParams:
 
     n_folds: int = 5
     validation_fraction: float = 0.25
-    n_trees: int = 300
-    max_depth: int = 18
-    min_samples_leaf: int = 4
-    max_features: str | int | float = "sqrt"
-    hard_negative_weight: float = 3.0
-    balanced_bootstrap: bool = True
-    samples_per_class: int | None = None
-    class_weight: str | None = "balanced"
-    laplace: bool = True
-    oob_weights: bool = True
-    calibrate: bool = True
-    tau_p: float = 0.72
-    tau_c_m: float = 0.008
-    tau_r: float = 0.0
+    model: ForestParams = ForestParams()
     trees_per_task: int = 50
     baselines: tuple[str, ...] = BASELINES
     ablations: tuple[str, ...] = ()
@@ -134,16 +122,8 @@ class SceneForestParams:
             raise ValueError("validation_fraction must lie in (0, 1)")
         if self.trees_per_task < 1:
             raise ValueError("trees_per_task must be at least 1")
-        self.forest_params()  # validates the forest part
-
-    def forest_params(self) -> ForestParams:
-        return ForestParams(
-            n_trees=self.n_trees, max_depth=self.max_depth, min_samples_leaf=self.min_samples_leaf,
-            max_features=self.max_features, hard_negative_weight=self.hard_negative_weight,
-            balanced_bootstrap=self.balanced_bootstrap, samples_per_class=self.samples_per_class,
-            class_weight=self.class_weight,
-            laplace=self.laplace, oob_weights=self.oob_weights, calibrate=self.calibrate,
-            tau_p=self.tau_p, tau_c_m=self.tau_c_m, tau_r=self.tau_r)
+        if not isinstance(self.model, ForestParams):
+            raise ValueError(f"model must be ForestParams, got {type(self.model).__name__}")
 
 
 @dataclass
@@ -316,7 +296,7 @@ def scene_forest(descriptors: pa.Table, labels: pa.Table, replicas: dict[str, An
         raise BadInput(f"all {n} labelled candidates are {'feasible' if y[0] else 'infeasible'}; "
                        "the forest needs both classes (more scenes, or check candidate_labels)")
     hard = hard_negatives(y, data["frame_id"], data["object_id"])
-    fp = params.forest_params()
+    fp = params.model
     folds = group_folds(groups, params.n_folds, seed=seed if split_seed is None else split_seed)
     n_folds = int(folds.max()) + 1
     all_cols = np.arange(X.shape[1])
@@ -487,3 +467,117 @@ def _table(parts: list[dict], schema: pa.Schema, sort: tuple[str, ...]) -> pa.Ta
     t = pa.table({n: pa.array(cols[n].tolist() if schema.field(n).type == pa.string() else cols[n],
                               type=schema.field(n).type) for n in schema.names})
     return t.sort_by([(c, "ascending") for c in sort])
+
+
+# -- the stage ---------------------------------------------------------------------------------
+def replica_arrays(replicas) -> dict[str, np.ndarray] | None:
+    """The ``replicas`` dataset (index table + Zarr group, or None) as candidate ids (N,) and
+    values (N, R, D) in memory."""
+    if replicas is None:
+        return None
+    return {"candidate_id": replicas["index"].column("candidate_id").to_numpy(),
+            "values": np.asarray(replicas["arrays"]["values"][:])}
+
+
+def replica_matrix(replicas: dict[str, np.ndarray] | None, candidate_id: np.ndarray) -> np.ndarray | None:
+    """Replica values (N, R, D) aligned with ``candidate_id``; NaN where a candidate has none."""
+    if replicas is None:
+        return None
+    where = {int(c): i for i, c in enumerate(replicas["candidate_id"])}
+    idx = np.array([where.get(int(c), -1) for c in candidate_id])
+    vals = replicas["values"][np.maximum(idx, 0)]
+    vals[idx < 0] = np.nan
+    return vals
+
+
+def _selections(feature_selection):
+    """(main selection per fold, variant selections) of the screening stage's table, or Nones."""
+    if feature_selection is None:
+        return None, None
+    fs = feature_selection.to_pandas()
+    fs = fs[fs.selected].sort_values(["variant", "fold", "rank"])
+    sets = {v: {int(k): g["feature_index"].to_numpy(np.int64) for k, g in gv.groupby("fold")}
+            for v, gv in fs.groupby("variant")}
+    return sets.pop("main"), sets
+
+
+def run(descriptors: pa.Table, candidate_labels: pa.Table, replicas, feature_selection,
+        descriptor_notes: list[dict], *, params: SceneForestParams, seed: int, split_seed: int, map: Map):
+    """The ``forest`` dataset stage: out-of-fold and replica predictions of the balanced,
+    calibrated forest (and its baselines and ablations), the final model as an artifact, and
+    the measured latency per scene (descriptor time + forest scoring) for the report."""
+    import io
+
+    from graspforge.stage import Artifact, DatasetOutput
+    from graspforge.stages.models.balanced_forest import forest_files, predict_proba_fast
+
+    selection, sets = _selections(feature_selection)
+    res = scene_forest(descriptors, candidate_labels, replica_arrays(replicas), params=params, seed=seed,
+                       map=map, split_seed=split_seed, selection=selection,
+                       variant_selections=sets if selection is not None else None)
+    info = dict(res.info)
+    # classifier time per scene: the final forest scoring that scene's candidates (median of 3)
+    data = feature_matrix(descriptors, candidate_labels)
+    frames = data["frame_id"].astype(str)
+    per_scene = {}
+    for f in np.unique(frames):
+        x = _filled(data["X"][frames == f][:, res.columns], res.medians)
+        ts = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            predict_proba_fast(res.forest.arrays, x)
+            ts.append(time.perf_counter() - t0)
+        per_scene[str(f)] = float(np.median(ts))
+    info["forest_seconds_per_scene"] = per_scene
+    info["groups_needed"] = sorted({REGISTRY[int(i)].group for i in res.columns})
+    files = forest_files(res.forest, feature_names=res.feature_names, selected_indices=res.columns,
+                         seed=seed)
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(res.medians, dtype=np.float32), allow_pickle=False)
+    files = {**files, "medians.npy": buf.getvalue()}
+    return DatasetOutput(tables={"scene_predictions": res.predictions,
+                                 "replica_predictions": res.replica_predictions},
+                         artifacts={"forest_model": Artifact("forest", files)}, info=info,
+                         notes=_latency_notes(per_scene, info["groups_needed"], descriptor_notes))
+
+
+def _latency_notes(per_scene: dict[str, float], groups: list[str], descriptor_notes: list[dict]) -> dict:
+    """Per scene: descriptor time (the descriptors unit's seconds; and the frozen feature set's
+    share: its groups' own seconds plus their shared preparations) and forest scoring time."""
+    from graspforge.stages.scene.descriptors import GROUP_PREPS
+
+    markers = {m["entry_id"]: m for m in descriptor_notes}
+    preps = {q for g in groups for q in GROUP_PREPS[g]}
+    scenes = {}
+    for f, s in sorted(per_scene.items()):
+        m = markers.get(f, {})
+        row = {"features_s": float(m.get("seconds", float("nan"))), "forest_s": float(s)}
+        if m.get("own_seconds") and m.get("prep_seconds"):
+            row["features_selected_s"] = float(sum(m["own_seconds"][g] for g in groups)
+                                               + sum(m["prep_seconds"][q] for q in preps))
+        scenes[f] = row
+    return {"latency": {"scene_seconds": scenes, "groups_needed": groups}}
+
+
+def load_artifact(name: str, files: dict[str, bytes], where: str = ""):
+    """Decode the stage's ``forest_model`` artifact (checksums verified, no pickle)."""
+    from graspforge.stages.models.balanced_forest import forest_from_files
+
+    return forest_from_files(files, where=where or name)
+
+
+def _declare():
+    from graspforge.stage import Dataset, Map as MapInput, Seed, Stage, UnitNotes
+
+    return Stage("forest", run, per="dataset",
+                 inputs={"descriptors": Dataset("descriptors"), "candidate_labels": Dataset("candidate_labels"),
+                         "replicas": Dataset("replicas", optional=True),
+                         "feature_selection": Dataset("feature_selection", optional=True),
+                         "descriptor_notes": UnitNotes("descriptors"),
+                         "seed": Seed(), "split_seed": Seed("outer-splits"), "map": MapInput()},
+                 outputs=("scene_predictions", "replica_predictions", "forest_model"),
+                 params=SceneForestParams, version=1, load=load_artifact,
+                 description="the balanced, calibrated scene forest with baselines and ablations, out of fold (METHODS D)")
+
+
+STAGE = _declare()

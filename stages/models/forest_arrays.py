@@ -19,7 +19,6 @@ bit-identical results.
 """
 from __future__ import annotations
 
-import hashlib
 import io
 import zipfile
 from dataclasses import dataclass, field
@@ -30,12 +29,11 @@ __all__ = [
     "ForestArrays",
     "floor_float32",
     "read_npz",
-    "sha256_file",
     "traverse_batch",
     "traverse_batch_numpy",
     "traverse_one",
     "traverse_one_numpy",
-    "write_npz",
+    "npz_bytes",
 ]
 
 #: Levels evaluated per step by the single-row path (a 2**k - 1 node block per tree and step;
@@ -352,13 +350,14 @@ def traverse_one_numpy(arrays: ForestArrays, x32: np.ndarray) -> float:
 # --- deterministic npz files --------------------------------------------------------------
 
 
-def write_npz(path, arrays: dict[str, np.ndarray]) -> None:
-    """Write an ``.npz`` whose bytes depend only on the arrays (fixed zip dates, sorted names).
+def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    """An ``.npz`` whose bytes depend only on the arrays (fixed zip dates, sorted names).
 
     ``np.savez`` stamps the current time into the zip, so two saves of the same forest would
     get different checksums; this writer does not. Object arrays are refused (no pickle).
     """
-    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", compression=zipfile.ZIP_DEFLATED) as zf:
         for name in sorted(arrays):
             a = np.asarray(arrays[name])
             if a.dtype.hasobject:
@@ -371,20 +370,13 @@ def write_npz(path, arrays: dict[str, np.ndarray]) -> None:
             info.compress_type = zipfile.ZIP_DEFLATED
             info.external_attr = 0o644 << 16
             zf.writestr(info, buf.getvalue())
+    return out.getvalue()
 
 
-def read_npz(path) -> dict[str, np.ndarray]:
-    """Read every array of an ``.npz`` with ``allow_pickle=False``."""
-    with np.load(path, allow_pickle=False) as z:
+def read_npz(data: bytes) -> dict[str, np.ndarray]:
+    """Every array of an ``.npz`` (bytes) read with ``allow_pickle=False``."""
+    with np.load(io.BytesIO(data), allow_pickle=False) as z:
         return {name: z[name] for name in z.files}
-
-
-def sha256_file(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 # Last: _kernel reads this module's helpers (floor_float32, _tree_groups, BLOCK_LEVELS).

@@ -182,3 +182,35 @@ def _single_row_ms(arrays, X: np.ndarray, n: int) -> dict[str, float]:
         predict_one_fast(arrays, r)
         times.append(time.perf_counter() - t0)
     return {"predict_ms_per_grasp": float(np.median(times) * 1e3), "timed_rows": len(rows)}
+
+
+# -- the stage ---------------------------------------------------------------------------------
+def run(patch_pairs: pa.Table, robustness_notes: list[dict], *, params: PfcForestParams, seed: int,
+        map: Map):
+    """The ``pfc_forest`` dataset stage: out-of-fold PFC predictions from patch features, and
+    the labelling time per grasp (the robustness units' own seconds) to compare with."""
+    from graspforge.stage import DatasetOutput
+
+    res = pfc_forest(patch_pairs, params=params, seed=seed, map=map)
+    info = dict(res.info)
+    rows = sum(m.get("rows", 0) or 0 for m in robustness_notes)
+    if rows:
+        info["label_ms_per_grasp"] = 1e3 * sum(m.get("seconds", 0.0) for m in robustness_notes) / rows
+    notes = {}
+    if "predict_ms_per_grasp" in info:
+        notes["pfc_timing"] = {k: info[k] for k in ("predict_ms_per_grasp", "label_ms_per_grasp",
+                                                      "n_trees") if k in info}
+    return DatasetOutput(tables={"pfc_predictions": res.predictions}, info=info, notes=notes)
+
+
+def _declare():
+    from graspforge.stage import Dataset, Map as MapInput, Seed, Stage, UnitNotes
+
+    return Stage("pfc_forest", run, per="dataset",
+                 inputs={"patch_pairs": Dataset("patch_pairs"), "robustness_notes": UnitNotes("robustness"),
+                         "seed": Seed(), "map": MapInput()},
+                 outputs=("pfc_predictions",), params=PfcForestParams, version=1,
+                 description="a regression forest predicting PFC from patch features, out of fold (METHODS E)")
+
+
+STAGE = _declare()

@@ -12,7 +12,7 @@ strings the pure primitives of :mod:`.screening` together:
 2. **Gate.** Mutual information on the pool (NaN imputed with the given rows' medians, like
    :mod:`.scene_forest`), ``G = gate(S, I, α)``; the threshold is the gate of a feature with
    ``S = τ`` and ``I`` = the 95 % quantile of the MI against permuted labels
-   (:func:`.screening.gate_threshold`). Gated pool = ``G ≥`` threshold.
+   (:func:`.stability.gate_threshold`). Gated pool = ``G ≥`` threshold.
 3. **Correlation groups** (Spearman ``|ρ|`` within a family) on the gated pool.
 4. **Phase 1** (one ``map`` call, one task per inner fold by scene, :func:`.splits.group_folds`):
    the provisional balanced forest is fitted on the inner-training rows of the gated pool
@@ -37,7 +37,7 @@ strings the pure primitives of :mod:`.screening` together:
 7. **Subset size.** ``T_inf(k)`` = own seconds of the descriptor groups the first ``k``
    features need + each shared preparation they need counted once
    (:data:`.descriptors.GROUP_PREPS`) + ``forest_seconds``
-   (:func:`.screening.latency_curve`); ``J(k) = E_val(k) + β T_inf(k)/T_inf(p) + γ k/p`` with
+   (:func:`.stability.latency_curve`); ``J(k) = E_val(k) + β T_inf(k)/T_inf(p) + γ k/p`` with
    ``p`` = the gated pool size (the largest prefix; ``β = 0`` when ``latency_term=False``),
    ``k* = argmin J`` (smallest ``k`` on ties), ``selected = order[:k*]``.
 
@@ -62,7 +62,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from graspforge.stages.models import stability as screening
+from graspforge.stages.models import stability
 from graspforge.stages.scene.descriptors import GROUP_PREPS
 from graspforge.stages.common.errors import BadInput
 from graspforge.stages.models.balanced_forest import ForestParams, fit_tree, forest_from_trees, predict_proba_fast
@@ -328,7 +328,7 @@ class SelectionResult:
     selected : int64 (k*,)
         Descriptor column indices, in selection (R) order.
     provenance : pa.Table
-        :data:`.screening.PROVENANCE_SCHEMA`, one row per descriptor.
+        :data:`.stability.PROVENANCE_SCHEMA`, one row per descriptor.
     curve : dict of numpy arrays
         ``k`` (clipped grid), ``e_val`` (mean inner-fold error), ``e_val_std`` (over inner
         folds, ddof=0), ``t_inf`` (s per scene), ``j`` (J(k)), aligned.
@@ -409,7 +409,7 @@ def _cpi_task(shared: dict, fold: int, tree_seeds: np.ndarray, fp: ForestParams,
               conditional: bool, n_repeats: int, n_bins: int):
     """Phase 1: forest on the inner-train rows, CPI and error on the inner-val rows."""
     forest, xva, yva = _fit_provisional(shared, fold, None, tree_seeds, fp)
-    mean, std = screening.conditional_permutation_importance(
+    mean, std = stability.conditional_permutation_importance(
         forest.arrays, xva, yva, shared["group_id"], n_repeats=n_repeats, seed=cpi_seed,
         conditional=conditional, n_bins=n_bins, rho_abs=shared["rho"])
     err = balanced_error(yva, predict_proba_fast(forest.arrays, xva))
@@ -503,7 +503,7 @@ def select_features(X, y, hard, groups, replicas, *, names, families, params: Se
 
     # 1. stability ----------------------------------------------------------------------------
     t0 = time.perf_counter()
-    eps = screening.stability_eps(X, fraction=params.eps_fraction)
+    eps = stability.stability_eps(X, fraction=params.eps_fraction)
     if replicas is None:
         S = np.ones(d)
         source = "none: no replicas, S = 1 for every feature"
@@ -511,9 +511,9 @@ def select_features(X, y, hard, groups, replicas, *, names, families, params: Se
         R = np.asarray(replicas)
         if R.ndim != 3 or R.shape[0] != n or R.shape[2] != d:
             raise BadInput(f"replicas must have shape ({n}, B, {d}), got {R.shape}")
-        S = screening.stability(R, eps=eps)
+        S = stability.stability(R, eps=eps)
         source = f"replicas ({R.shape[1]} per row)"
-    tau = screening.fit_stability_threshold(S)
+    tau = stability.fit_stability_threshold(S)
     finite_s = np.isfinite(S)
     tau_applied = tau if params.stability_filter else -np.inf
     pool = finite_s & (S >= tau_applied)
@@ -532,13 +532,13 @@ def select_features(X, y, hard, groups, replicas, *, names, families, params: Se
     Xp = _filled(X[:, pool_idx], med_all[pool_idx])
     mi_seed = _sub_seed(seed, _TAG_MI)
     mi = np.full(d, np.nan)
-    mi[pool_idx] = screening.mutual_information(Xp, y, seed=mi_seed,
+    mi[pool_idx] = stability.mutual_information(Xp, y, seed=mi_seed,
                                                 n_neighbors=params.mi_neighbors)
-    null = screening.mutual_information_null(Xp, y, seed=mi_seed, n_neighbors=params.mi_neighbors,
+    null = stability.mutual_information_null(Xp, y, seed=mi_seed, n_neighbors=params.mi_neighbors,
                                              n_permutations=params.n_null_permutations)
     G = np.full(d, np.nan)
-    G[pool_idx] = screening.gate(S[pool_idx], mi[pool_idx], alpha=params.gate_alpha)
-    g_thr = screening.gate_threshold(tau, null, alpha=params.gate_alpha,
+    G[pool_idx] = stability.gate(S[pool_idx], mi[pool_idx], alpha=params.gate_alpha)
+    g_thr = stability.gate_threshold(tau, null, alpha=params.gate_alpha,
                                      quantile=params.gate_quantile)
     g_applied = g_thr
     gated = pool & (G >= g_applied)
@@ -553,7 +553,7 @@ def select_features(X, y, hard, groups, replicas, *, names, families, params: Se
     # 3. correlation groups -------------------------------------------------------------------
     t0 = time.perf_counter()
     Xg = np.ascontiguousarray(X[:, gidx])               # NaN kept: tasks fill per inner fold
-    gid_p, rho_p = screening.correlation_groups(_filled(Xg, med_all[gidx]), fam[gidx],
+    gid_p, rho_p = stability.correlation_groups(_filled(Xg, med_all[gidx]), fam[gidx],
                                                 threshold=params.rho_threshold)
     timings["groups"] = time.perf_counter() - t0
 
@@ -580,7 +580,7 @@ def select_features(X, y, hard, groups, replicas, *, names, families, params: Se
     timings["phase1"] = time.perf_counter() - t0
 
     # 5. redundancy order ---------------------------------------------------------------------
-    _, order_p = screening.redundancy(cpi_mean, rho_p, lam=params.lam)
+    _, order_p = stability.redundancy(cpi_mean, rho_p, lam=params.lam)
     order = gidx[order_p]
 
     # 6. phase 2 ------------------------------------------------------------------------------
@@ -598,10 +598,10 @@ def select_features(X, y, hard, groups, replicas, *, names, families, params: Se
     prep_shared = {pr: (params.prep_seconds[pr],
                         tuple(g for g in all_groups if pr in GROUP_PREPS.get(g, ())))
                    for pr in preps_needed}
-    t_inf = screening.latency_curve(order, fgroup, ks, params.group_seconds,
+    t_inf = stability.latency_curve(order, fgroup, ks, params.group_seconds,
                                     params.forest_seconds, shared=prep_shared)
     beta = params.beta if params.latency_term else 0.0
-    k_star, J = screening.subset_search(e_val, t_inf, ks, p, beta=beta, gamma=params.gamma,
+    k_star, J = stability.subset_search(e_val, t_inf, ks, p, beta=beta, gamma=params.gamma,
                                         tie_tol=params.tie_tol)
     selected = order[:k_star].astype(np.int64)
 
@@ -613,7 +613,7 @@ def select_features(X, y, hard, groups, replicas, *, names, families, params: Se
     cm = np.full(d, np.nan)
     cs = np.full(d, np.nan)
     cm[gidx], cs[gidx] = cpi_mean, cpi_std
-    prov = screening.provenance_table(
+    prov = stability.provenance_table(
         names, fam, stability=S, eps=eps, stability_threshold=tau_applied, mi=mi, gate=G,
         gate_threshold=g_applied, group_id=gid, cpi_mean=cm, cpi_std=cs, rho_abs=rho,
         k_star=k_star, lam=params.lam)
@@ -647,3 +647,114 @@ def select_features(X, y, hard, groups, replicas, *, names, families, params: Se
     return SelectionResult(selected=selected, provenance=prov, curve=curve, k_star=int(k_star),
                            stability_threshold=float(tau), gate_threshold=float(g_thr), info=info,
                            order=order.astype(np.int64))
+
+
+# -- the stage ---------------------------------------------------------------------------------
+def run(descriptors: pa.Table, candidate_labels: pa.Table, replicas, *, params: ScreeningParams,
+        seed: int, split_seed: int, map: Map):
+    """The ``screening`` dataset stage: the selection of every outer training part (and of all
+    rows: the frozen set), with the ablation variants and ranked baselines out of fold.
+
+    Outer folds are independent, so they are screened side by side on threads (each feeds the
+    cluster its own small tasks); results are gathered in fold order, never in finishing order.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from graspforge import schemas
+    from graspforge.schemas.descriptors import REGISTRY
+    from graspforge.stage import DatasetOutput
+    from graspforge.stages.models.forest import feature_matrix, hard_negatives, replica_arrays, replica_matrix
+
+    data = feature_matrix(descriptors, candidate_labels)
+    X, y, groups = data["X"], data["y"], data["frame_id"].astype(str)
+    if len(set(groups)) < 2 or y.min() == y.max():
+        raise BadInput("screening needs labelled candidates of both classes in at least 2 scenes")
+    hard = hard_negatives(y, data["frame_id"], data["object_id"])
+    rep = replica_matrix(replica_arrays(replicas), data["candidate_id"])
+    names = [d.name for d in REGISTRY]
+    families = [d.group for d in REGISTRY]
+    p = params
+    folds = group_folds(groups, p.n_folds, seed=split_seed)
+    n_folds = int(folds.max()) + 1
+    sp = p.selection()
+
+    def screen_fold(k):
+        """Every selection of one outer training part (k = -1: all rows, the frozen set)."""
+        rows = np.flatnonzero(folds != k) if k >= 0 else np.arange(len(y))
+        args = (X[rows], y[rows], hard[rows], groups[rows], None if rep is None else rep[rows])
+        kw = {"names": names, "families": families, "seed": seed + 1 + k, "map": map}
+        main = select_features(*args, params=sp, **kw)
+        found = [("main", main)]
+        for v in (p.variants if k >= 0 else ()):  # the variants are compared out of fold only
+            if v in ("impurity_ranked", "permutation_ranked"):  # same size k* as the main set
+                found.append((v, ranked_selection(X[rows], y[rows], hard[rows], groups[rows],
+                                                  main.k_star, method=v, params=sp, seed=seed + 1 + k)))
+            else:
+                found.append((v, select_features(*args, params=variant_params(sp, v), **kw)))
+        return found
+
+    ks = (*range(n_folds), -1)
+    with ThreadPoolExecutor(max_workers=min(len(ks), 3)) as pool:
+        per_fold = list(pool.map(screen_fold, ks))
+    prov, curves, info = [], [], {}
+    for k, found in zip(ks, per_fold):
+        main = found[0][1]
+        info[str(k)] = {"k_star": int(main.k_star), **{kk: v for kk, v in main.info.items()
+                                                        if isinstance(v, (int, float, str, dict))}}
+        for v, res in found:
+            if isinstance(res, np.ndarray):
+                prov.append(_ranked_provenance(res, k, v, names, families, main.k_star))
+            else:
+                prov.append(_with_fold(res.provenance, k, v))
+                curves.append(_curve_rows(res, k, v))
+    spec = schemas.FEATURE_SELECTION
+    table = pa.concat_tables([t.select(spec.schema.names).cast(spec.schema) for t in prov])
+    curve = pa.concat_tables([c.cast(schemas.SUBSET_CURVE.schema) for c in curves])
+    return DatasetOutput(tables={"feature_selection": table, "subset_curve": curve},
+                         info={"folds": n_folds, "per_fold": info})
+
+
+def _with_fold(t: pa.Table, fold: int, variant: str) -> pa.Table:
+    return (t.add_column(0, "fold", pa.array(np.full(t.num_rows, fold, np.int32)))
+             .add_column(1, "variant", pa.array([variant] * t.num_rows)))
+
+
+def _curve_rows(res, fold: int, variant: str) -> pa.Table:
+    c = res.curve
+    n = len(c["k"])
+    return pa.table({
+        "fold": pa.array(np.full(n, fold, np.int32)), "variant": [variant] * n,
+        "k": pa.array(c["k"], pa.int32()), "e_val": c["e_val"], "e_val_std": c["e_val_std"],
+        "t_inf_s": c["t_inf"], "j": c["j"], "chosen": pa.array(np.asarray(c["k"]) == res.k_star)})
+
+
+def _ranked_provenance(top, fold, variant, names, families, k_star) -> pa.Table:
+    """Provenance rows of a ranked baseline: its top-k set, no screening quantities."""
+    from graspforge import schemas
+
+    spec = schemas.FEATURE_SELECTION
+    n = len(names)
+    rank = np.full(n, -1, np.int32)
+    rank[top] = np.arange(len(top), dtype=np.int32)
+    sel = rank >= 0
+    cols = {f: pa.nulls(n, spec.schema.field(f).type) for f in spec.schema.names}
+    cols.update({"fold": pa.array(np.full(n, fold, np.int32)), "variant": pa.array([variant] * n),
+                 "feature_index": pa.array(np.arange(n, dtype=np.int32)), "name": pa.array(names),
+                 "family": pa.array(families), "rank": pa.array(np.where(sel, rank, None), pa.int32()),
+                 "k_star": pa.array(np.full(n, k_star, np.int32)), "selected": pa.array(sel),
+                 "reason": pa.array(np.where(sel, "selected", "beyond_k").tolist())})
+    return pa.table(cols, schema=spec.schema)
+
+
+def _declare():
+    from graspforge.stage import Dataset, Map as MapInput, Seed, Stage
+
+    return Stage("screening", run, per="dataset",
+                 inputs={"descriptors": Dataset("descriptors"), "candidate_labels": Dataset("candidate_labels"),
+                         "replicas": Dataset("replicas", optional=True), "seed": Seed(),
+                         "split_seed": Seed("outer-splits"), "map": MapInput()},
+                 outputs=("feature_selection", "subset_curve"), params=ScreeningParams, version=1,
+                 description="nested-fold stability screening and latency-aware subset search (METHODS C)")
+
+
+STAGE = _declare()

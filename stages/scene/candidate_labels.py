@@ -518,3 +518,24 @@ def label_candidates(frame: Frame, candidates: pa.Table, meshes: dict[str, trime
         "reachable": pa.array(reach, type=pa.bool_()),
         "feasible": pa.array(feasible, type=pa.bool_()),
     }, CANDIDATE_LABELS.schema)
+
+
+# -- the stage ---------------------------------------------------------------------------------
+def run(frame: Frame, candidates: pa.Table, meshes, poses, *, params: LabelParams, rng):
+    """The ``candidate_labels`` stage: feasibility of every candidate of a rendered scene from
+    its objects' meshes. ``poses`` is not read: it declares that the usable objects are those
+    the frame was rendered with (an object whose poses failed is in neither)."""
+    return label_candidates(frame, candidates, meshes, params=params, rng=rng)
+
+
+def _declare():
+    from graspforge.stage import Loaded, Rng, SceneObjects, Stage, Table
+
+    return Stage("candidate_labels", run, per="frame", kinds=("rendered",),
+                 inputs={"frame": Loaded("frames"), "candidates": Table("candidates"),
+                         "meshes": SceneObjects("objects"), "poses": SceneObjects("poses"), "rng": Rng()},
+                 outputs=("candidate_labels",), params=LabelParams, version=1,
+                 description="ground truth of rendered candidates: robustness, collision and reach (METHODS B5)")
+
+
+STAGE = _declare()

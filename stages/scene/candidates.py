@@ -1035,3 +1035,25 @@ def generate_candidates(frame: Frame, *, params: CandidateParams,
                   opening[keep], centre[kp], axes[ka], np.broadcast_to(a, (len(keep), 3)), obj,
                   score[keep], inst[keep].astype(np.int32),
                   e["valid_depth_fraction"].reshape(-1)[keep])
+
+
+# -- the stage ---------------------------------------------------------------------------------
+def run(frame: Frame, *, params: CandidateParams, rng):
+    """The ``candidates`` stage: the frame's grasp candidates; the search's frame statistics
+    ride along as the unit's ``frame_stats`` array (read by ``frame_diagnostics``)."""
+    from graspforge.stage import UnitOutput
+
+    stats: dict = {}
+    t = generate_candidates(frame, params=params, rng=rng, stats=stats)
+    return UnitOutput(table=t, arrays={"frame_stats": stats["frame"]})
+
+
+def _declare():
+    from graspforge.stage import Loaded, Rng, Stage
+
+    return Stage("candidates", run, per="frame", inputs={"frame": Loaded("frames"), "rng": Rng()},
+                 outputs=("candidates",), params=CandidateParams, version=3,
+                 description="grasp candidates on the objects above the support surface (METHODS B2)")
+
+
+STAGE = _declare()

@@ -815,3 +815,27 @@ def descriptor_table(candidates: pa.Table, values: np.ndarray) -> pa.Table:
     for j, d in enumerate(REGISTRY):
         cols[d.name] = pa.array(np.ascontiguousarray(values[:, j]), type=pa.float32())
     return table(cols, schema)
+
+
+# -- the stage ---------------------------------------------------------------------------------
+def run(frame: Frame, candidates: pa.Table, gripper, *, params: DescriptorParams):
+    """The ``descriptors`` stage: the five descriptor groups of every candidate; per-group
+    seconds go to the unit's notes (screening's latency term and the report read them)."""
+    from graspforge.stage import UnitOutput
+
+    res = compute_descriptors(frame, candidates, params=params, gripper=gripper)
+    return UnitOutput(table=descriptor_table(candidates, res.values),
+                      info={"group_seconds": res.seconds, "own_seconds": res.own_seconds,
+                            "prep_seconds": res.prep_seconds, "n_candidates": candidates.num_rows})
+
+
+def _declare():
+    from graspforge.stage import Gripper, Loaded, Stage, Table
+
+    return Stage("descriptors", run, per="frame",
+                 inputs={"frame": Loaded("frames"), "candidates": Table("candidates"), "gripper": Gripper()},
+                 outputs=("descriptors",), params=DescriptorParams, version=1,
+                 description="appearance, depth-edge, geometry, antipodal and reach descriptors per candidate (METHODS B3)")
+
+
+STAGE = _declare()

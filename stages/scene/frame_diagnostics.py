@@ -151,3 +151,23 @@ def _reason(frame, st, params, p, valid_share, n) -> str:
                 "friction cone")
     return (f"too few grasp positions: {n} candidates, {int(st['passing_lines'])} of "
             f"{int(st['lines'])} lines pass every test ({int(st['antipodal_lines'])} antipodal)")
+
+
+# -- the stage ---------------------------------------------------------------------------------
+def run(entry, frame: Frame, candidates, candidate_arrays, candidate_params, *, params: DiagnosticsParams):
+    """The ``frame_diagnostics`` stage: one row per frame saying why it has few candidates."""
+    return diagnose_frame(frame, candidates, params=params, candidate_params=candidate_params,
+                          source=entry.source, kind=entry.kind, stats=candidate_arrays["frame_stats"])
+
+
+def _declare():
+    from graspforge.stage import Arrays, Entry, Loaded, ParamsOf, Stage, Table
+
+    return Stage("frame_diagnostics", run, per="frame",
+                 inputs={"entry": Entry(), "frame": Loaded("frames"), "candidates": Table("candidates"),
+                         "candidate_arrays": Arrays("candidates"), "candidate_params": ParamsOf("candidates")},
+                 outputs=("frame_diagnostics",), params=DiagnosticsParams, version=1,
+                 description="per frame: support, workspace, objects found and why candidates are few")
+
+
+STAGE = _declare()

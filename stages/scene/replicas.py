@@ -287,3 +287,27 @@ def compute_replicas(frame: Frame, candidates: pa.Table, *, params: ReplicaParam
                                   gripper=gripper)
         values[:, d.replica] = res.values
     return values, replica_table(draws)
+
+
+# -- the stage ---------------------------------------------------------------------------------
+def run(frame: Frame, candidates: pa.Table, descriptor_params, gripper, *, params: ReplicaParams, rng):
+    """The ``replicas`` stage: descriptors recomputed under perturbations of the frame."""
+    from graspforge.stage import UnitOutput
+
+    values, t = compute_replicas(frame, candidates, params=params, descriptor_params=descriptor_params,
+                                 gripper=gripper, rng=rng)
+    ids = np.asarray(candidates.column("candidate_id").to_numpy(zero_copy_only=False), dtype=np.int64)
+    return UnitOutput(table=t, arrays={"candidate_id": ids, "values": values})
+
+
+def _declare():
+    from graspforge.stage import Gripper, Loaded, ParamsOf, Rng, Stage, Table
+
+    return Stage("replicas", run, per="frame",
+                 inputs={"frame": Loaded("frames"), "candidates": Table("candidates"),
+                         "descriptor_params": ParamsOf("descriptors"), "gripper": Gripper(), "rng": Rng()},
+                 outputs=("replicas", "replica_params"), params=ReplicaParams, version=1,
+                 description="descriptors under lighting, depth-dropout and calibration perturbations (METHODS B4)")
+
+
+STAGE = _declare()

@@ -59,7 +59,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .store import Store, atomic_write_bytes
+from graspforge.pipeline.store import Store, atomic_write_bytes
 
 __all__ = ["build_report", "ReportError", "PAPER_PFC", "select_gallery_frames", "candidate_segments"]
 

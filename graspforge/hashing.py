@@ -46,6 +46,7 @@ def digest(obj: Any) -> str:
 
 
 def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
+    """sha256 of a file's bytes (hex), read in 1 MiB blocks."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         while block := f.read(chunk):
@@ -53,10 +54,13 @@ def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
-def stable_u64(text: str) -> int:
-    """A 64-bit unsigned hash of ``text`` (blake2b), identical across processes."""
-    return int.from_bytes(hashlib.blake2b(text.encode(), digest_size=8).digest(), "little")
+def stable_u64(*parts: str) -> int:
+    """A 64-bit unsigned hash of strings (blake2b, 8-byte digest, parts joined by NUL),
+    identical across processes and machines."""
+    text = "\x00".join(parts)
+    return int.from_bytes(hashlib.blake2b(text.encode("utf-8"), digest_size=8).digest(), "little")
 
 
-def stable_u32(text: str) -> int:
-    return stable_u64(text) & 0xFFFFFFFF
+def stable_u32(*parts: str) -> int:
+    """The low 32 bits of :func:`stable_u64`."""
+    return stable_u64(*parts) & 0xFFFFFFFF
