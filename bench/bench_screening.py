@@ -1,6 +1,6 @@
 """The screening dataset stage on a built store: in process vs a LocalCluster of 1 and 2 workers.
 
-Runs the real ``_screening`` adapter (every outer fold's training part, then all rows: the
+Runs the real ``screening`` stage function (every outer fold's training part, then all rows: the
 frozen set) on the store's committed descriptors, labels and replicas, with the
 ``ScreeningParams`` of the store's committing run (``runs/<id>/manifest.json`` →
 ``params.screening``) and the seeds the runner derives from that run's seed, so the result is
@@ -57,11 +57,12 @@ def main() -> int:
     args = ap.parse_args()
 
     from distributed import Client, LocalCluster
-    from graspforge.pipeline.dataset_stages import DatasetContext, _screening, dask_map
-    from graspforge.pipeline.seeds import unit_seed_sequence
+    from graspforge.pipeline.dataset_stages import dask_map
+    from graspforge.pipeline.params import build_params
     from graspforge.pipeline.store import Store
+    from graspforge.seeds import derive_seed
+    from graspforge.stages.models import screening
     from graspforge.stages.models.forest import feature_matrix, serial_map
-    from graspforge.stages.models.screening import ScreeningParams
 
     store = Store(args.store)
     cur = store.current()
@@ -71,11 +72,11 @@ def main() -> int:
         return 2
     run_id = cur["committed_by"]
     manifest = json.loads((store.root / "runs" / run_id / "manifest.json").read_text())
-    params = ScreeningParams(**manifest["params"]["screening"])
+    params = build_params(screening.STAGE.params, manifest["params"]["screening"], "screening")
     run_seed = int(manifest.get("seed", 0))
     # the runner's seeds (run_dataset_stages), so the tables match the committed ones
-    seed = int(unit_seed_sequence(run_seed, "screening", "dataset").generate_state(1, np.uint32)[0])
-    split = int(unit_seed_sequence(run_seed, "outer-splits", "dataset").generate_state(1, np.uint32)[0])
+    seed = derive_seed(run_seed, "screening", "dataset")
+    split = derive_seed(run_seed, "outer-splits", "dataset")
     datasets = cur["datasets"]
     present = {n: datasets[n] for n in ("descriptors", "candidate_labels", "replicas")
                if n in datasets and datasets[n].get("rows", 1) > 0}
@@ -96,7 +97,7 @@ def main() -> int:
     reps = cache["replicas"]["arrays"]["values"].shape[1] if "replicas" in cache else 0
     print(f"store {store.root} (run {run_id}, seed {run_seed}): {n_rows} candidate rows, "
           f"{n_feat} descriptors, {n_scenes} scenes, {reps} replicas/row; "
-          f"n_folds={params.n_folds}, n_inner={params.n_inner}, n_trees={params.n_trees}, "
+          f"n_folds={params.n_folds}, n_inner={params.n_inner}, n_trees={params.model.n_trees}, "
           f"n_repeats={params.n_repeats}, variants={list(getattr(params, 'variants', ())) or 'none'}")
     print(f"machine: {os.cpu_count()} CPUs visible (shared); repeats={args.repeats}")
 
@@ -108,11 +109,9 @@ def main() -> int:
             calls.append((fn.__name__, len(items)))
             return map_fn(fn, items, shared)
 
-        ctx = DatasetContext(params=params, seed=seed, split_seed=split, read=lambda n: cache[n],
-                             has=lambda n: n in cache, map=counting_map, store=store,
-                             unit_markers=lambda st: [])
         t0 = time.perf_counter()
-        out = _screening(ctx)
+        out = screening.run(cache["descriptors"], cache["candidate_labels"], cache.get("replicas"),
+                            params=params, seed=seed, split_seed=split, map=counting_map)
         return time.perf_counter() - t0, out, calls
 
     # every mode is timed once per round, rounds interleaved (serial, 1 worker, 2 workers, ...)

@@ -15,7 +15,7 @@ import numpy as np
 
 from .hashing import stable_u32
 
-__all__ = ["seed_sequence", "rng", "derive_seed", "check_seed"]
+__all__ = ["seed_sequence", "rng", "derive_seed", "check_seed", "child"]
 
 
 def check_seed(seed) -> int:
@@ -56,3 +56,10 @@ def rng(entropy: int | Sequence[int], *key: int | str, namespace: str | None = N
 def derive_seed(entropy: int | Sequence[int], *key: int | str, namespace: str | None = None) -> int:
     """A 32-bit int seed of :func:`seed_sequence` (for code that takes an int seed)."""
     return int(seed_sequence(entropy, *key, namespace=namespace).generate_state(1, np.uint32)[0])
+
+
+def child(generator: np.random.Generator) -> np.random.Generator:
+    """A generator of its own, spawned from ``generator``'s seed sequence: one step of a unit
+    that must not shift the draws of another (the frames stage's support search after the
+    render) gets it."""
+    return np.random.Generator(np.random.PCG64(generator.bit_generator.seed_seq.spawn(1)[0]))

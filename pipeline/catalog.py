@@ -966,7 +966,7 @@ class Catalog:
             from .registry import producers
 
             info = ds[name]
-            files = {f: self.store.read_bytes(f"{info['path']}/{f}") for f in info["files"]}
+            files = self.store.read_dataset(name, info)
             return producers()[name].load(name, files, self.store.url(info["path"]))
         if name in ds:
             table = self.store.read_dataset(name, ds[name], filters=filters, columns=columns)
@@ -1054,7 +1054,9 @@ class Catalog:
 
         spec = DATASETS.get(name)
         specs = {a.name: a for a in spec.arrays} if spec is not None else {}
-        grouped = name == "frames" or not any(True for _ in group.array_keys())
+        # one group per entry (not row-aligned arrays): frames of any size
+        grouped = (spec is not None and spec.format == "zarr" and not spec.aligned_with) \
+            or not any(True for _ in group.array_keys())
         if grouped:  # one group per entry (frames of any size): stack those selected
             ids = index.column(id_col).to_pylist()
             arrays: dict[str, np.ndarray] = {}
@@ -1115,12 +1117,10 @@ class Catalog:
                 coords[c] = (dim, obj)
             else:
                 coords[c] = (dim, col.to_numpy(zero_copy_only=False))
-        if name == "replicas" and "D" in sizes:
-            from graspforge.schemas.descriptors import names as descriptor_names
-
-            dn = list(descriptor_names())
-            if len(dn) == sizes["D"]:
-                coords["D"] = ("D", np.array(dn, dtype=object))
+        for axis, labels in (spec.axis_labels.items() if spec is not None else ()):
+            values = list(labels())  # e.g. the descriptor names along replicas' "D"
+            if axis in sizes and len(values) == sizes[axis]:
+                coords[axis] = (axis, np.array(values, dtype=object))
         if "B" in sizes:
             coords["B"] = ("B", np.arange(sizes["B"]))
 

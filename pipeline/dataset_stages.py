@@ -23,7 +23,6 @@ import logging
 import time
 from typing import Any, Callable
 
-import pyarrow as pa
 
 from graspforge import schemas
 from graspforge import stage as decl

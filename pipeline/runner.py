@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
-import fcntl
 import logging
 import math
 import os
@@ -53,12 +52,7 @@ def _is_store_error(store: Store, exc: OSError) -> bool:
     names = [n for n in (exc.filename, exc.filename2) if isinstance(n, (str, bytes, os.PathLike))]
     if not names:  # a failed write() names no file; the driver and the units write only the store
         return True
-    if not store.is_local:  # fsspec names objects by bucket path, with or without the protocol
-        base = store.url().split("://", 1)[-1].rstrip("/") + "/"
-        return any(os.fsdecode(n).split("://", 1)[-1].startswith(base) for n in names)
-    root = str(store.root)
-    return any(os.path.abspath(os.fsdecode(n)).startswith(root + os.sep)
-               or str(Path(os.fsdecode(n)).resolve()).startswith(root + os.sep) for n in names)
+    return any(store.owns_path(os.fsdecode(n)) for n in names)
 
 
 @contextlib.contextmanager
@@ -77,8 +71,7 @@ def _store_errors(store: Store) -> Iterator[dict[str, str]]:
             what = f"committing {exc.graspforge_dataset!r}"
         verb = "read" if what in ("planning the run", "reading current.json") else "write to"
         try:
-            committed = ((store.root / "current.json").is_file() if store.is_local
-                         else store.exists("current.json"))
+            committed = store.has_current()
         except OSError:  # the store cannot even be listed: say so without a second traceback
             committed = False
         kept = "the last committed version is intact" if committed else "nothing was committed"
@@ -168,23 +161,11 @@ def connect(workers: int | None, scheduler: str | None, dashboard: bool = True) 
 
 @contextlib.contextmanager
 def _lock(store: Store) -> Iterator[None]:
+    """The run lock: an flock on a local folder, ``lock.json`` created only if absent on
+    object storage (the backend decides); another holder raises StoreLocked."""
     store.check_writable()
-    if not store.is_local:  # no flock on object storage: lock.json, created only if absent
-        with store.object_lock(StoreLocked):
-            yield
-        return
-    f = open(store.root / ".lock", "a+")
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        f.close()
-        raise StoreLocked(f"another graspforge run is using {store.root}; wait for it to finish "
-                          "(or, if it died, rerun: the lock goes with the process)") from None
-    try:
+    with store.lock(StoreLocked):
         yield
-    finally:
-        fcntl.flock(f, fcntl.LOCK_UN)
-        f.close()
 
 
 def _warm_up() -> None:

@@ -20,6 +20,7 @@ __all__ = [
     "VEC3",
     "DatasetSpec",
     "ArraySpec",
+    "FromParams",
     "OBJECTS",
     "GRASPS",
     "ROBUSTNESS",
@@ -52,25 +53,35 @@ VEC3 = pa.list_(pa.float64(), 3)
 
 
 @dataclass(frozen=True)
+class FromParams:
+    """An array dimension whose size is a field of the producing stage's params."""
+
+    field: str
+    default: int
+
+    def size(self, params: Any = None) -> int:
+        return int(getattr(params, self.field)) if params is not None else self.default
+
+
+@dataclass(frozen=True)
 class ArraySpec:
     """One Zarr array of an array dataset: dtype and trailing shape (rows are axis 0).
 
-    A shape entry may name a field of the producing stage's params (``"size_px"``): the
-    shape then follows the params (:meth:`DatasetSpec.resolved`)."""
+    A shape entry is a size (int), a named axis of unknown size (str: ``"B"`` replicas, ``"D"``
+    descriptors; xarray uses the name) or :class:`FromParams` (the size is a field of the
+    producing stage's params, e.g. the patch size: :meth:`resolved`)."""
 
     name: str
     dtype: str
-    shape: tuple[int | str, ...]
+    shape: tuple[int | str | FromParams, ...]
     description: str
 
     def resolved(self, params: Any = None) -> "ArraySpec":
-        """The spec with every named dimension taken from ``params`` (or the field's default
-        when no params are given)."""
-        if all(isinstance(d, int) for d in self.shape):
+        """The spec with every :class:`FromParams` size taken from ``params`` (None: defaults)."""
+        if not any(isinstance(d, FromParams) for d in self.shape):
             return self
-        dims = tuple(d if isinstance(d, int) else int(getattr(params, d) if params is not None
-                                                          else _param_default(d)) for d in self.shape)
-        return replace(self, shape=dims)
+        return replace(self, shape=tuple(d.size(params) if isinstance(d, FromParams) else d
+                                         for d in self.shape))
 
 
 @dataclass(frozen=True)
@@ -105,6 +116,8 @@ class DatasetSpec:
     arrays: tuple[ArraySpec, ...] = field(default=())
     aligned_with: str | None = None
     schema_from: Callable[[Any], pa.Schema] | None = None
+    #: named axis -> labels along it (xarray coordinates), e.g. descriptor names along "D"
+    axis_labels: dict[str, Callable[[], Any]] = field(default_factory=dict)
 
     @property
     def major(self) -> int:
@@ -206,6 +219,9 @@ ROBUSTNESS = DatasetSpec(
     ),
 )
 
+#: the patch side, pixels: ``size_px`` of the patch stages' params (default 15)
+_PATCH_PX = FromParams("size_px", 15)
+
 PATCHES = DatasetSpec(
     name="patches",
     version="1.0",
@@ -213,20 +229,13 @@ PATCHES = DatasetSpec(
     description="Local surface patch pairs at both contacts (METHODS A4), row-aligned with grasps.",
     schema=pa.schema([("grasp_id", pa.int64()), ("object_id", pa.string())]),
     arrays=(
-        ArraySpec("depth", "float32", (2, "size_px", "size_px"),
+        ArraySpec("depth", "float32", (2, _PATCH_PX, _PATCH_PX),
                   "signed offset of the surface from the contact plane along the closing "
                   "direction, m (positive = into the object); misses hold the sentinel"),
-        ArraySpec("mask", "bool", (2, "size_px", "size_px"), "True where the pixel's ray hit the surface"),
+        ArraySpec("mask", "bool", (2, _PATCH_PX, _PATCH_PX), "True where the pixel's ray hit the surface"),
     ),
     aligned_with="grasps",
 )
-
-def _param_default(name: str) -> Any:
-    """Default of a params field that a schema names (the patch stages' ``size_px``)."""
-    from graspforge.stages.mesh.patches import PatchParams
-
-    return getattr(PatchParams(), name)
-
 
 def _patch_pairs_schema(params: Any = None) -> pa.Schema:
     """patch_pairs columns; the disc feature lists hold one value per patch pixel inside the
@@ -386,6 +395,12 @@ FRAME_DIAGNOSTICS = DatasetSpec(
 )
 
 
+def _descriptor_names() -> list[str]:
+    from .descriptors import names
+
+    return list(names())
+
+
 def _descriptor_schema() -> pa.Schema:
     from .descriptors import names
 
@@ -411,6 +426,7 @@ REPLICAS = DatasetSpec(
     schema=pa.schema([("candidate_id", pa.int64()), ("frame_id", pa.string())]),
     arrays=(ArraySpec("values", "float32", ("B", "D"), "descriptor values per replica"),),
     aligned_with="candidates",
+    axis_labels={"D": lambda: list(_descriptor_names())},
 )
 
 REPLICA_PARAMS = DatasetSpec(

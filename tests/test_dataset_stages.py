@@ -22,10 +22,10 @@ from tests.helpers import dataset_files, ycb
 
 OBJECTS = ["011_banana", "055_baseball", "061_foam_brick", "005_tomato_soup_can"]
 FOREST = {"model": {"n_trees": 16}, "trees_per_task": 8, "n_folds": 4, "ablations": ["no_balancing"]}
-SCREEN = {"n_folds": 4, "n_inner": 2, "n_trees": 12, "trees_per_task": 12, "n_repeats": 2,
+SCREEN = {"n_folds": 4, "n_inner": 2, "model": {"n_trees": 12}, "trees_per_task": 12, "n_repeats": 2,
           "k_grid": [4, 8, 16, 32],
           "variants": ["no_stability", "marginal", "no_latency", "impurity_ranked", "permutation_ranked"]}
-PFC = {"n_trees": 8, "trees_per_task": 4, "n_folds": 4}
+PFC = {"model": {"n_trees": 8}, "trees_per_task": 4, "n_folds": 4}
 
 
 def _catalog(folder):
@@ -162,7 +162,7 @@ def test_no_held_out_object_reaches_the_regression(run2):
     _, store_root, _ = run2
     pp = _read(store_root, "patch_pairs")
     log: list = []
-    res = pfc_forest(pp, params=PfcForestParams(**PFC), seed=3, map=_recording_map(log))
+    res = pfc_forest(pp, params=build_params(PfcForestParams, PFC, "pfc_forest"), seed=3, map=_recording_map(log))
     preds = res.predictions.to_pandas()
     t = pp.sort_by([("object_id", "ascending"), ("grasp_id", "ascending")])
     objects = np.asarray(t["object_id"].to_pylist())

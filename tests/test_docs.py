@@ -31,9 +31,9 @@ SCANNED_SUFFIXES = {".py", ".md", ".toml", ".ipynb", ".yaml", ".yml"}
 EXCLUDED_DIRS = {".venv", "venv", ".git", "__pycache__", ".pytest_cache", "build", "dist",
                  "node_modules", "store"}
 
-#: Links to these pages are not checked: they are written alongside the stage-contract
-#: refactor and may not exist yet when this test runs. No other link is exempt.
-PENDING_DOCS = {"stage-contract.md", "adding-a-stage.md", "dag.md"}
+#: Links to these pages are not exempt from the check (every page now exists); kept as an
+#: empty set so a page written later can be listed while it is drafted.
+PENDING_DOCS: set[str] = set()
 
 #: Every section of the methods, as the docstrings number them. docs/methods.md must have a
 #: heading for each (G, H and I are planned systems, A6 a planned stage).
@@ -312,8 +312,21 @@ def test_checkers_reject_what_they_should():
     assert link_problem(page, "no-such-page.md") is not None
     assert link_problem(page, "methods.md#no-such-heading") is not None
     assert link_problem(page, "methods.md#a2-antipodal-sampling") is None
-    assert link_problem(page, "dag.md") is None          # pending, see PENDING_DOCS
+    assert link_problem(page, "dag.md") is None
+    assert link_problem(page, "dag-of-another-project.md") is not None
     assert link_problem(page, "https://example.org/x.md") is None
     assert slug("A3 Robustness label (probability of force closure)") \
         == "a3-robustness-label-probability-of-force-closure"
     assert slug("current.json, the commit point") == "currentjson-the-commit-point"
+
+
+def test_dag_page_matches_the_declarations():
+    """docs/dag.md is generated from the stage declarations; a new or changed stage must
+    regenerate it (``graspforge dag --output docs/dag.md``)."""
+    from graspforge.pipeline.dag import dag_markdown
+    from graspforge.pipeline.registry import stages
+
+    page = (DOCS / "dag.md").read_text()
+    assert page == dag_markdown(), "docs/dag.md is stale: run graspforge dag --output docs/dag.md"
+    for name in stages():  # every stage is drawn and listed
+        assert f"| `{name}` |" in page and f"{name}" in page.split("```")[1]

@@ -26,7 +26,7 @@ NOTEBOOKS = sorted((REPO / "notebooks").glob("*.ipynb"))
 # ablations, fewer baselines and trees (the notebooks need every dataset, not every model)
 TRIM = {"forest": {"model": {"n_trees": 12}, "trees_per_task": 12, "n_folds": 4, "ablations": [],
                    "baselines": ["logistic", "sklearn_rf"]},
-        "screening": {"variants": [], "n_trees": 8, "trees_per_task": 8, "k_grid": [4, 8, 16]},
+        "screening": {"variants": [], "model": {"n_trees": 8}, "trees_per_task": 8, "k_grid": [4, 8, 16]},
         "evaluation": {"n_resamples": 100}}
 
 

@@ -199,7 +199,8 @@ def test_conditional_cpi_smaller_than_marginal_for_the_copy(sdata):
     assert column(cond, "cpi_mean")[1] < column(marg, "cpi_mean")[1]
 
 
-@pytest.mark.parametrize("kw", [{"balanced_bootstrap": False}, {"conditional": False},
+@pytest.mark.parametrize("kw", [{"model": {"n_trees": 60, "max_depth": 12, "balanced_bootstrap": False}},
+                                {"conditional": False},
                                 {"latency_term": False}, {"lam": 0.0}])
 def test_ablations_give_consistent_results(sdata, kw):
     res = run(sdata, seed=3, **kw)
@@ -301,7 +302,7 @@ def test_params_json_roundtrip_and_validation():
     assert SelectionParams.from_json(d) == prm
     for bad in ({"n_inner": 1}, {"k_grid": ()}, {"k_grid": (0, 2)}, {"gate_alpha": 1.5},
                 {"beta": -1.0}, {"group_seconds": {"a": -0.1}}, {"n_repeats": 0},
-                {"n_trees": 0}, {"rho_threshold": 2.0}, {"forest_seconds": float("nan")}):
+                {"model": {"n_trees": 0}}, {"rho_threshold": 2.0}, {"forest_seconds": float("nan")}):
         with pytest.raises((ValueError, TypeError)):
             SelectionParams(**bad)
 

@@ -11,9 +11,9 @@ with ``k' = mix(k + γ)`` so nearby keys start at unrelated points of the sequen
 """
 from __future__ import annotations
 
-import hashlib
-
 import numpy as np
+
+from graspforge.hashing import stable_u64 as _stable_u64
 
 __all__ = ["GAMMA", "splitmix64", "uniform", "normal", "normal_planar", "hash_ids", "stable_u64"]
 
@@ -166,9 +166,8 @@ def normal(keys, n: int, dims: int) -> np.ndarray:
 
 
 def stable_u64(*parts: str) -> np.uint64:
-    """Stable 64-bit hash of strings (blake2b, 8-byte digest, parts separated by NUL)."""
-    h = hashlib.blake2b("\x00".join(parts).encode("utf-8"), digest_size=8).digest()
-    return np.uint64(int.from_bytes(h, "little"))
+    """:func:`graspforge.hashing.stable_u64` as a numpy ``uint64`` (for the mixing below)."""
+    return np.uint64(_stable_u64(*parts))
 
 
 def hash_ids(object_id: str, origin: str, index) -> np.ndarray:

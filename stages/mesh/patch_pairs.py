@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pyarrow as pa
 
-from graspforge.schemas import PATCH_PAIRS, disc_size
+from graspforge.schemas import PATCH_PAIRS
 
 from graspforge.stages.common.tables import column_vec3, fixed_list, table
 from graspforge.stages.mesh.patches import PatchArrays, PatchParams

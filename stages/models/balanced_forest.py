@@ -46,6 +46,7 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
+from graspforge import seeds as seeding
 from graspforge.hashing import sha256_hex
 
 from graspforge.stages.models.forest_arrays import (
@@ -439,7 +440,7 @@ def fit_tree_on_sample(X, y, counts, *, params: ForestParams, seed: int,
         rows = np.flatnonzero(oob & (y == c))
         cap = params.oob_max_per_class
         if cap is not None and rows.size > cap:
-            r = rng if rng is not None else np.random.default_rng(seed)
+            r = rng if rng is not None else seeding.rng(int(seed))
             rows = np.sort(r.choice(rows, size=cap, replace=False))
         if rows.size:
             f = leaf_prob[_apply_chunked(est, x32, rows)]
@@ -459,7 +460,7 @@ def fit_tree_on_sample(X, y, counts, *, params: ForestParams, seed: int,
 
 
 def _fit_tree(x32, y, h, params, seed):
-    rng = np.random.default_rng(int(seed))
+    rng = seeding.rng(int(seed))
     counts = draw_bootstrap(y, h, params=params, rng=rng)
     sk_seed = int(rng.integers(0, 2**32 - 1))
     return fit_tree_on_sample(x32, y, counts, params=params, seed=sk_seed, rng=rng)

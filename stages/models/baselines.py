@@ -39,6 +39,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from graspforge import seeds as seeding
 from graspforge.stages.common.errors import BadInput
 
 __all__ = ["BASELINES", "BaselineParams", "fit_predict", "impute_median"]
@@ -148,7 +149,7 @@ def impute_median(X_train, X_test=None):
 
 def _seeds(seed: int) -> tuple[int, int]:
     """(model random_state < 2**31, subsample seed) derived from ``seed``."""
-    rng = np.random.default_rng(int(seed))
+    rng = seeding.rng(int(seed))
     return int(rng.integers(0, 2**31 - 1)), int(rng.integers(0, 2**63))
 
 
@@ -176,7 +177,7 @@ def _check(name, X_train, y_train, X_test):
 
 def _stratified_subsample(y, m, seed):
     """Row indices of a class-stratified subsample of ``m`` rows (sorted), both classes kept."""
-    rng = np.random.default_rng(seed)
+    rng = seeding.rng(int(seed))
     pos, neg = np.flatnonzero(y == 1), np.flatnonzero(y == 0)
     m_pos = int(np.clip(round(m * pos.size / y.size), 1, min(pos.size, m - 1)))
     m_neg = min(neg.size, m - m_pos)

@@ -61,7 +61,7 @@ from graspforge.schemas import (
 )
 
 from graspforge.stages.models import statistics as st
-from graspforge.stages.common.randomness import stable_u64
+from graspforge import seeds as seeding
 from graspforge.stages.common.tables import table
 from graspforge.stages.common.errors import BadInput
 
@@ -218,15 +218,12 @@ def _unit_interval(a: np.ndarray, name: str, what: str) -> None:
         raise BadInput(f"{what}: column {name!r} must lie in [0, 1]")
 
 
-def _tag(name: str) -> int:
-    return int(stable_u64("graspforge.evaluation", name)) & 0xFFFFFFFF
-
-
 def _rng(seed: int, *names: str) -> np.random.Generator:
-    if isinstance(seed, bool) or int(seed) != seed or seed < 0:
-        raise BadInput(f"seed must be a non-negative integer, got {seed!r}")
-    ss = np.random.SeedSequence(int(seed), spawn_key=tuple(_tag(n) for n in names))
-    return np.random.default_rng(ss)
+    """The generator of one resampling family (names hashed under this module's namespace)."""
+    try:
+        return seeding.rng(seed, *(str(n) for n in names), namespace="graspforge.evaluation")
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
 
 
 def _codes(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

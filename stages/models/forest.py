@@ -38,6 +38,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import pyarrow as pa
 
+from graspforge import seeds as seeding
 from graspforge.schemas import REPLICA_PREDICTIONS, SCENE_PREDICTIONS
 from graspforge.schemas.descriptors import REGISTRY
 
@@ -235,12 +236,12 @@ def serial_map(fn, items, shared):
 
 
 def _seeds(seed: int, fold: int, n: int) -> np.ndarray:
-    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1, fold)))
-    return rng.integers(0, 2**63, size=n, dtype=np.int64)
+    """The ``n`` tree seeds of one outer fold (the same for every variant: paired)."""
+    return seeding.rng(seed, 1, fold).integers(0, 2**63, size=n, dtype=np.int64)
 
 
 def _sub_seed(seed: int, *key: int) -> int:
-    return int(np.random.SeedSequence(seed, spawn_key=key).generate_state(1, np.uint32)[0])
+    return seeding.derive_seed(seed, *key)
 
 
 def scene_forest(descriptors: pa.Table, labels: pa.Table, replicas: dict[str, Any] | None, *,

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from graspforge import seeds as seeding
 from graspforge.stages.models import forest_arrays as _fa
 
 __all__ = ["ABI", "ENV_DISABLE", "KERNEL", "LOAD_ERROR", "Kernel", "reload"]
@@ -180,7 +181,7 @@ class Kernel:
         The single-row path sums a 2-D array with ``ndarray.sum()``, the batch path uses
         ``np.add.reduceat(..., axis=1)``; each is matched against both modes.
         """
-        rng = np.random.default_rng(20240917)
+        rng = seeding.rng(20240917)
         ok_one, ok_grp = {0: True, 1: True}, {0: True, 1: True}
         for n in (1, 2, 3, 7, 8, 9, 15, 16, 17, 100, 127, 128, 129, 130, 200, 257, 300, 1000,
                   1801, 5000):

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from graspforge import seeds as seeding
 from graspforge.schemas import PFC_PREDICTIONS
 
 from graspforge.stages.common.errors import BadInput
@@ -50,8 +51,8 @@ class PfcForestParams:
     ----------
     n_folds : int
         Outer folds by object (clipped to the number of objects).
-    n_trees, max_depth, min_samples_leaf, max_features :
-        The regression forest (:class:`.pfc_model.RegressionForestParams`).
+    model : RegressionForestParams
+        The regression forest (``--set pfc_forest.model.n_trees=50``).
     trees_per_task : int
         Trees fitted by one task.
     timing_rows : int
@@ -59,10 +60,7 @@ class PfcForestParams:
     """
 
     n_folds: int = 5
-    n_trees: int = 100
-    max_depth: int = 18
-    min_samples_leaf: int = 4
-    max_features: float | int | str = 1.0 / 3.0
+    model: RegressionForestParams = RegressionForestParams()
     trees_per_task: int = 25
     timing_rows: int = 200
 
@@ -71,12 +69,8 @@ class PfcForestParams:
             raise ValueError("n_folds must be at least 2")
         if self.trees_per_task < 1:
             raise ValueError("trees_per_task must be at least 1")
-        self.forest_params()
-
-    def forest_params(self) -> RegressionForestParams:
-        return RegressionForestParams(n_trees=self.n_trees, max_depth=self.max_depth,
-                                      min_samples_leaf=self.min_samples_leaf,
-                                      max_features=self.max_features)
+        if not isinstance(self.model, RegressionForestParams):
+            raise ValueError(f"model must be RegressionForestParams, got {type(self.model).__name__}")
 
 
 @dataclass
@@ -121,11 +115,11 @@ def pfc_forest(patch_pairs: pa.Table, *, params: PfcForestParams, seed: int,
     angle = t.column("antipodality").to_numpy(zero_copy_only=False).astype(np.float64)
     folds = group_folds(objects, params.n_folds, seed=seed)
     n_folds = int(folds.max()) + 1
-    fp = params.forest_params()
+    fp = params.model
     items, spans = [], []
     for k in range(n_folds):
         train = np.flatnonzero(folds != k)
-        rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1, k)))
+        rng = seeding.rng(seed, 1, k)
         seeds = rng.integers(0, 2**63, size=fp.n_trees, dtype=np.int64)
         med = _medians(X[train])  # a user grasp without contacts has NaN geometry
         first = len(items)

@@ -49,6 +49,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import pyarrow as pa
+from graspforge import seeds as seeding
 from graspforge.schemas import PATCH_PAIRS
 
 from graspforge.stages.models.forest_arrays import ForestArrays
@@ -213,7 +214,7 @@ def _fit(x32, y, params: RegressionForestParams, seed: int):
     from sklearn.tree import DecisionTreeRegressor
 
     n = x32.shape[0]
-    rng = np.random.default_rng(int(seed))
+    rng = seeding.rng(int(seed))
     if params.bootstrap:
         counts = np.bincount(rng.integers(0, n, size=n), minlength=n).astype(np.int64)
     else:

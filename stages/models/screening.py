@@ -62,6 +62,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from graspforge import seeds as seeding
 from graspforge.stages.models import stability
 from graspforge.stages.scene.descriptors import GROUP_PREPS
 from graspforge.stages.common.errors import BadInput
@@ -128,8 +129,9 @@ class SelectionParams:
         ``k*`` is the smallest ``k`` with ``J(k) ≤ min J + tie_tol``.
     k_grid : tuple of int
         Prefix sizes tried (clipped to the pool size, which is always included).
-    n_trees, max_depth, min_samples_leaf, balanced_bootstrap :
-        The provisional forest (``balanced_bootstrap=False``: "no class balancing" ablation).
+    model : ForestParams
+        The provisional forest (60 trees of depth 12 by default; ``model.balanced_bootstrap=False``:
+        the "no class balancing" ablation); ``--set screening.model.n_trees=30``.
     trees_per_task : int
         Kept for symmetry with the scene forest's configuration; a selection task always fits
         its whole provisional forest (CPI and E need every tree), so it does not split tasks.
@@ -158,10 +160,7 @@ class SelectionParams:
     latency_term: bool = True
     tie_tol: float = 0.0
     k_grid: tuple[int, ...] = (2, 4, 8, 12, 16, 24, 32, 48, 64, 96, 126)
-    n_trees: int = 60
-    max_depth: int = 12
-    min_samples_leaf: int = 4
-    balanced_bootstrap: bool = True
+    model: ForestParams = ForestParams(n_trees=60, max_depth=12, min_samples_leaf=4)
     trees_per_task: int = 60
     group_seconds: dict[str, float] = field(default_factory=lambda: dict(_DEFAULT_GROUP_SECONDS))
     prep_seconds: dict[str, float] = field(default_factory=lambda: dict(_DEFAULT_PREP_SECONDS))
@@ -175,7 +174,7 @@ class SelectionParams:
             return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
 
         for name in ("n_inner", "n_null_permutations", "mi_neighbors", "n_repeats", "n_bins",
-                     "n_trees", "max_depth", "min_samples_leaf", "trees_per_task"):
+                     "trees_per_task"):
             if not is_int(getattr(self, name)):
                 raise TypeError(f"{name} must be an int, got {getattr(self, name)!r}")
         for name in ("eps_fraction", "gate_alpha", "gate_quantile", "rho_threshold", "lam",
@@ -183,7 +182,7 @@ class SelectionParams:
             v = getattr(self, name)
             if not is_num(v) or not math.isfinite(v):
                 raise TypeError(f"{name} must be a finite number, got {v!r}")
-        for name in ("stability_filter", "conditional", "latency_term", "balanced_bootstrap"):
+        for name in ("stability_filter", "conditional", "latency_term"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name} must be a bool")
         if self.n_inner < 2:
@@ -215,17 +214,19 @@ class SelectionParams:
         object.__setattr__(self, "group_seconds", _seconds_dict(self.group_seconds, "group_seconds"))
         object.__setattr__(self, "prep_seconds", _seconds_dict(self.prep_seconds, "prep_seconds"))
         object.__setattr__(self, "forest_seconds", float(self.forest_seconds))
-        self.forest_params()  # validates the forest part
+        if isinstance(self.model, dict):  # from JSON
+            object.__setattr__(self, "model", ForestParams.from_json(self.model))
+        if not isinstance(self.model, ForestParams):
+            raise TypeError(f"model must be ForestParams, got {type(self.model).__name__}")
 
     def forest_params(self) -> ForestParams:
-        """The provisional forest (the final forest's defaults otherwise)."""
-        return ForestParams(n_trees=self.n_trees, max_depth=self.max_depth,
-                            min_samples_leaf=self.min_samples_leaf,
-                            balanced_bootstrap=self.balanced_bootstrap)
+        """The provisional forest."""
+        return self.model
 
     def to_json(self) -> dict:
         d = asdict(self)
         d["k_grid"] = list(d["k_grid"])
+        d["model"] = self.model.to_json()
         return d
 
     @classmethod
@@ -300,15 +301,15 @@ def ranked_selection(X, y, hard, groups, k: int, *, method: str, params: Selecti
     k = int(min(max(k, 1), X.shape[1]))
     if method == "impurity_ranked":
         xf = _filled(X, _medians(X))
-        rf = RandomForestClassifier(n_estimators=params.n_trees, max_depth=params.max_depth,
-                                    min_samples_leaf=params.min_samples_leaf,
+        rf = RandomForestClassifier(n_estimators=params.model.n_trees, max_depth=params.model.max_depth,
+                                    min_samples_leaf=params.model.min_samples_leaf,
                                     class_weight="balanced_subsample", random_state=seed, n_jobs=1)
         imp = rf.fit(xf, y).feature_importances_
     elif method == "permutation_ranked":
         folds = group_folds(np.asarray(groups).astype(str), max(2, params.n_inner), seed=seed)
         tr, va = folds != 0, folds == 0
         med = _medians(X[tr])
-        rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(7,)))
+        rng = seeding.rng(seed, 7)
         forest = fit_forest(_filled(X[tr], med), y[tr], np.asarray(hard)[tr],
                             params=params.forest_params(), rng=rng)
         imp, _ = conditional_permutation_importance(
@@ -358,11 +359,11 @@ class SelectionResult:
 
 
 def _sub_seed(seed: int, *key: int) -> int:
-    return int(np.random.SeedSequence(int(seed), spawn_key=key).generate_state(1, np.uint32)[0])
+    return seeding.derive_seed(int(seed), *key)
 
 
 def _tree_seeds(seed: int, fold: int, n: int) -> np.ndarray:
-    rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(_TAG_TREES, fold)))
+    rng = seeding.rng(int(seed), _TAG_TREES, fold)
     return rng.integers(0, 2**63, size=n, dtype=np.int64)
 
 

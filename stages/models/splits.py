@@ -24,20 +24,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from graspforge.stages.common.randomness import stable_u64
+from graspforge import seeds as seeding
 from graspforge.stages.common.errors import BadInput
 
 __all__ = ["group_folds", "inner_split"]
 
 
-def _tag(name: str) -> int:
-    return int(stable_u64("graspforge.splits", name)) & 0xFFFFFFFF
-
-
 def _rng(seed: int, name: str) -> np.random.Generator:
-    if isinstance(seed, bool) or int(seed) != seed or seed < 0:
-        raise BadInput(f"seed must be a non-negative integer, got {seed!r}")
-    return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(_tag(name),)))
+    try:
+        return seeding.rng(seed, name, namespace="graspforge.splits")
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
 
 
 def _labels(values, name: str, n: int | None = None) -> np.ndarray:

@@ -57,6 +57,7 @@ import pyarrow as pa
 
 from graspforge.stages.models import cpi as _cpi
 from graspforge.stages.models.forest_arrays import ForestArrays
+from graspforge import seeds as seeding
 from graspforge.stages.common.errors import BadInput
 
 __all__ = [
@@ -329,7 +330,7 @@ def mutual_information_null(X, y, *, seed: int, n_neighbors: int = 3,
     y = _labels(y, Xi.shape[0])
     out = []
     for p in range(n_permutations):
-        rng = np.random.default_rng(np.random.SeedSequence([int(seed), 1, p]))
+        rng = seeding.rng((int(seed), 1, p))
         out.append(mutual_information(Xi, rng.permutation(y), seed=seed,
                                       n_neighbors=n_neighbors))
     return np.asarray(out).reshape(n_permutations, Xi.shape[1])
@@ -502,14 +503,14 @@ def permutation_indices(strata, *, seed: int, feature: int, repeat: int) -> np.n
     """The permutation :func:`conditional_permutation_importance` applies to ``x_feature``.
 
     ``x_perm = x[perm]``, rows moved only within their stratum, drawn from
-    ``np.random.default_rng(SeedSequence([seed, feature, repeat]))`` (so it does not depend on
+    ``graspforge.seeds.rng((seed, feature, repeat))`` (entropy words ``[seed, feature, repeat]``) (so it does not depend on
     which other features or repeats are evaluated, or in which order).
 
     Returns
     -------
     intp (N,)
     """
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(feature), int(repeat)]))
+    rng = seeding.rng((int(seed), int(feature), int(repeat)))
     return _cpi.stratified_permutation(np.asarray(strata), rng)
 
 

@@ -78,6 +78,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import trimesh
 
+from graspforge import seeds as seeding
 from graspforge.schemas import CANDIDATE_LABELS
 
 from graspforge.stages.common.collision import object_bvh
@@ -483,7 +484,7 @@ def label_candidates(frame: Frame, candidates: pa.Table, meshes: dict[str, trime
             "center": vec3((c[rows] - t) @ r),  # Rᵀ(c − t), row-wise
             "axis": vec3(v[rows] @ r),
         })
-        res = label_robustness(mesh, g, params=rob, rng=np.random.default_rng(seed))
+        res = label_robustness(mesh, g, params=rob, rng=seeding.rng(int(seed)))
         col = "pfc" if prof.estimator == "pfc" else "pfc_mean"
         pfc[rows] = np.asarray(res.column(col).to_numpy(), dtype=np.float64)
         n_samples[rows] = np.asarray(res.column("n_samples").to_numpy(), dtype=np.int32)

@@ -8,9 +8,9 @@ index row plus its arrays (:func:`.rgbd.frame_record`).
 """
 from __future__ import annotations
 
-import numpy as np
 import pyarrow as pa
 
+from graspforge import seeds as seeding
 from graspforge import schemas
 from graspforge.stage import Entry, EntryFiles, Rng, SceneObjects, Stage, UnitOutput
 from graspforge.stages.common.errors import BadInput
@@ -40,7 +40,7 @@ def run(entry, files, meshes, poses, *, params: SupportParams, rng) -> UnitOutpu
         frame = load_frame(data, frame_id=entry.entry_id, spec=CaptureSpec(**dict(entry.capture)),
                            rng=rng, estimate_pose=False)
     # a stream of its own: the render's and the loader's draws stay what they were
-    own = np.random.Generator(np.random.PCG64(rng.bit_generator.seed_seq.spawn(1)[0]))
+    own = seeding.child(rng)
     frame = frame_with_support(frame, params, own, kind=entry.kind)
     row, arrays = frame_record(frame, source=entry.source, kind=entry.kind)
     return UnitOutput(table=pa.Table.from_pylist([row], schema=schemas.FRAMES.schema), arrays=arrays)

@@ -34,6 +34,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pyarrow as pa
 
+from graspforge import seeds as seeding
 from graspforge.schemas import REPLICA_PARAMS
 from graspforge.schemas.descriptors import REGISTRY
 
@@ -222,7 +223,7 @@ def perturb_frame(frame: Frame, draw: ReplicaDraw) -> Frame:
         n_valid = int(valid.sum())
         n_drop = int(round(draw.dropout_fraction * n_valid))
         if n_drop:
-            g = np.random.default_rng(draw.dropout_seed)
+            g = seeding.rng(int(draw.dropout_seed))
             edge = _edge_pixels(depth, draw.edge_threshold_m) & valid
             e_idx = np.flatnonzero(edge)
             o_idx = np.flatnonzero(valid & ~edge)
