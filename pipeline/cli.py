@@ -21,29 +21,37 @@ __all__ = ["main"]
 
 
 def _parse_set(items: list[str]) -> dict[str, dict[str, Any]]:
+    """``--set STAGE.PARAM=VALUE`` (``STAGE.GROUP.FIELD=VALUE`` for nested params) as nested
+    mappings; values are YAML (``3``, ``0.5``, ``[a, b]``, ``null``)."""
+    from .params import dotted, merge
+
     out: dict[str, dict[str, Any]] = {}
     for item in items:
         name, sep, value = item.partition("=")
-        stage, dot, key = name.partition(".")
-        if not sep or not dot or not key:
-            raise SystemExit(f"--set takes STAGE.PARAM=VALUE (e.g. grasps.n_grasps=50); got {item!r}")
-        out.setdefault(stage, {})[key] = yaml.safe_load(value)
+        if not sep or "." not in name:
+            raise SystemExit(f"--set takes STAGE.PARAM=VALUE (e.g. grasps.n_grasps=50, "
+                             f"forest.model.n_trees=100); got {item!r}")
+        try:
+            out = merge(out, dotted(name, yaml.safe_load(value)))
+        except ValueError as exc:
+            raise SystemExit(f"--set {item!r}: {exc}") from None
     return out
 
 
 def _overrides(args) -> dict[str, dict[str, Any]]:
-    merged: dict[str, dict[str, Any]] = {}
+    """The run config's params, then every ``--set``, deep-merged (later wins)."""
+    from .params import merge
+
+    layers: list[dict[str, Any]] = []
     if args.config:
         cfg = yaml.safe_load(Path(args.config).read_text()) or {}
         if not isinstance(cfg, dict) or not isinstance(cfg.get("params", {}), dict):
             raise SystemExit(f"{args.config}: a run config is a mapping with an optional 'params' mapping")
-        for k, v in (cfg.get("params") or {}).items():
-            merged.setdefault(k, {}).update(v or {})
+        layers.append(cfg.get("params") or {})
         if "seed" in cfg and args.seed is None:
             args.seed = int(cfg["seed"])
-    for k, v in _parse_set(args.set or []).items():
-        merged.setdefault(k, {}).update(v)
-    return merged
+    layers.append(_parse_set(args.set or []))
+    return merge(*layers)
 
 
 def _write_summary(path: str | None, status: str, code: int, error: str | None, result=None) -> None:
@@ -122,7 +130,7 @@ def _cmd_status(args) -> int:
     try:
         plan = make_plan(read_catalog(args.catalog), Store(args.store), seed=args.seed or 0,
                          only=args.only, overrides=_overrides(args))
-    except CatalogError as exc:
+    except (CatalogError, ValueError) as exc:  # a bad catalog, an unknown stage or param
         print(f"error: {exc}", file=sys.stderr)
         return 2
     from .plan import dataset_stage_status, entry_changes

@@ -121,11 +121,16 @@ class RobustnessParams:
     profile : str or RobustnessProfile
         A key of :data:`PROFILES`, or an explicit profile (e.g. a zero-noise one in tests).
     max_opening_m : float
-        Jaw opening the closing starts from, m (the gripper's max opening).
+        Jaw opening the closing starts from, m (default: the catalog gripper's max opening).
     """
 
     profile: str | RobustnessProfile = "dexnet2016"
     max_opening_m: float = 0.08
+
+    @classmethod
+    def gripper_defaults(cls, gripper) -> dict:
+        """Defaults taken from the catalog's gripper: the jaws open as wide as it does."""
+        return {"max_opening_m": gripper.max_opening_m}
 
     def resolved(self) -> RobustnessProfile:
         """The profile object."""
