@@ -33,6 +33,20 @@ def _default(f: dataclasses.Field) -> Any:
     return dataclasses.MISSING
 
 
+def _group_class(cls: type, name: str) -> type | None:
+    """The dataclass a field holds, from its annotation (``X``, ``X | None``), if any."""
+    import typing
+
+    try:
+        hint = typing.get_type_hints(cls).get(name)
+    except Exception:  # noqa: BLE001 (an unresolvable annotation: not a group)
+        return None
+    for h in (hint, *typing.get_args(hint)):
+        if isinstance(h, type) and dataclasses.is_dataclass(h):
+            return h
+    return None
+
+
 def build_params(cls: type, overrides: Mapping[str, Any] | None, where: str,
                  gripper: Mapping[str, Any] | None = None, base: Any = None):
     """A validated ``cls`` from ``overrides`` (nested mappings for nested groups).
@@ -61,8 +75,11 @@ def build_params(cls: type, overrides: Mapping[str, Any] | None, where: str,
         if name == "gripper":
             continue
         start = getattr(base, name) if base is not None else _default(fields[name])
-        if dataclasses.is_dataclass(start) and isinstance(value, Mapping):
+        if isinstance(value, Mapping) and dataclasses.is_dataclass(start):
             kwargs[name] = build_params(type(start), value, f"{where}.{name}", gripper, base=start)
+        elif isinstance(value, Mapping) and (group := _group_class(cls, name)) is not None:
+            # a group whose default is None (derived later): built from the group's defaults
+            kwargs[name] = build_params(group, value, f"{where}.{name}", gripper)
         else:
             kwargs[name] = value
     if "gripper" in fields:

@@ -1,36 +1,62 @@
-"""Every per-entry stage passes the conformance suite of tests/contracts.py on real data:
-YCB scans (a closed one and an open one), scenes rendered from them and real RealSense frames."""
+"""Every declared stage, per-entry and dataset, passes the contract checks of tests/contracts.py
+(one test per (stage, check), e.g. ``test_stage_contract[robustness-check_deterministic]``).
+
+The shared data is built once for the module and only where a check asks for it: the contract
+catalog (YCB meshes, rendered scenes, RealSense frames), its per-entry units computed in-process,
+the dataset stages run on them, and two real runs of the catalog on one and on two workers."""
 from __future__ import annotations
 
-import shutil
-
 import pytest
-import yaml
 
-from graspforge.pipeline.registry import stages
-from tests.contracts import check_stage
-from tests.helpers import SHARED, write_catalog, ycb
+from tests.contracts import (all_stage_checks, build_dataset_store, build_entry_store,
+                             build_worker_stores, write_contract_catalog)
+
+CHECKS = all_stage_checks()
 
 
 @pytest.fixture(scope="module")
-def catalog(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("contract-cat")
-    # two entries of each kind, so a batch can fail midway
-    path = write_catalog(folder, {"011_banana": ycb("011_banana"), "025_mug": ycb("025_mug")},
-                         params={"grasps": {"n_grasps": 15}, "candidates": {"n_candidates": 8},
-                                 "replicas": {"n_replicas": 2}})
-    (folder / "rs").mkdir()
-    for name in ("cheezit", "pepper"):
-        shutil.copyfile(SHARED / "captures/realsense_tabletop/npz" / f"{name}.npz", folder / "rs" / f"{name}.npz")
-    cat = yaml.safe_load(path.read_text())
-    cat["sources"]["bin"] = {"kind": "rendered_scenes", "meshes": "test", "scenes": 2,
-                             "render": {"objects_per_scene": [2, 2], "width": 160, "height": 120,
-                                        "fx": 150.0, "fy": 150.0}}
-    cat["sources"]["rs"] = {"kind": "captures", "format": "npz", "glob": "rs/*.npz", "depth_units": "m"}
-    path.write_text(yaml.safe_dump(cat))
-    return path
+def contract_catalog(tmp_path_factory):
+    return write_contract_catalog(tmp_path_factory.mktemp("contract-catalog"))
 
 
-@pytest.mark.parametrize("stage_name", list(stages()))
-def test_stage_contract(stage_name, catalog, tmp_path):
-    check_stage(stage_name, catalog, tmp_path)
+@pytest.fixture(scope="module")
+def entry_store(contract_catalog, tmp_path_factory):
+    return build_entry_store(contract_catalog, tmp_path_factory.mktemp("contract-entry") / "store")
+
+
+@pytest.fixture(scope="module")
+def dataset_store(entry_store, tmp_path_factory):
+    return build_dataset_store(entry_store, tmp_path_factory.mktemp("contract-dataset") / "store")
+
+
+@pytest.fixture(scope="module")
+def worker_stores(contract_catalog, tmp_path_factory, cluster1, cluster2):
+    return build_worker_stores(contract_catalog, tmp_path_factory.mktemp("contract-workers"),
+                               cluster1, cluster2)
+
+
+class _Data:
+    """The stores a check uses, fetched (built once per module) when first touched."""
+
+    _fixtures = {"entry": "entry_store", "dataset": "dataset_store", "workers": "worker_stores"}
+
+    def __init__(self, request, tmp):
+        self._request, self.tmp = request, tmp
+
+    def __getattr__(self, name):
+        if name in self._fixtures:
+            return self._request.getfixturevalue(self._fixtures[name])
+        raise AttributeError(name)
+
+
+@pytest.mark.parametrize("stage, check", CHECKS, ids=[f"{s.name}-{c.__name__}" for s, c in CHECKS])
+def test_stage_contract(stage, check, request, tmp_path):
+    check(stage, _Data(request, tmp_path))
+
+
+def test_every_declared_stage_is_checked():
+    from graspforge.stages import declarations
+
+    assert {s.name for s, _ in CHECKS} == {s.name for s in declarations()}
+    assert all(any(c.__name__ == "check_deterministic" for s2, c in CHECKS if s2.name == s.name)
+               for s in declarations())

@@ -307,7 +307,14 @@ def sample_grasps(mesh: trimesh.Trimesh, *, object_id: str,
         :data:`graspforge.schemas.GRASPS` with ``origin="antipodal"``, at most ``n_grasps``
         rows sorted by ``sample_index``; ``grasp_id = hash_ids(object_id, "antipodal",
         sample_index)``. See the module docstring for every sampling choice.
+
+    Raises
+    ------
+    BadInput
+        If the mesh has no faces (nothing to grasp).
     """
+    if len(mesh.faces) == 0 or len(mesh.vertices) == 0:
+        raise BadInput("the mesh has no faces: nothing to sample grasps on")
     base = int(rng.integers(0, 2**63))
     isect = intersector(mesh)
     per_round = params.oversample * params.n_grasps

@@ -414,7 +414,9 @@ def evaluate_scene(predictions: pa.Table, replica_predictions: pa.Table | None =
     ------
     BadInput
         Missing columns, no rows, nulls in ids/labels/scores, scores outside [0, 1], repeated
-        candidates of a model, or a missing reference model.
+        candidates of a model, a missing reference model, or fewer than 2 scenes (the
+        intervals resample scenes). Labels of one class are not bad input: the metrics that
+        need both classes (ROC-AUC) are NaN, the others are reported.
     """
     what = "scene predictions"
     _require(predictions, SCENE_PREDICTIONS, what)
@@ -430,6 +432,8 @@ def evaluate_scene(predictions: pa.Table, replica_predictions: pa.Table | None =
     with np.errstate(invalid="ignore"):
         gate = (clear >= params.tau_c_m) & (reach >= params.tau_r_m)   # NaN (null) fails
     frame_ids, codes = _codes(frames)
+    if len(frame_ids) < 2:
+        raise BadInput(f"{what}: {len(frame_ids)} scene; intervals resample scenes, so at least 2 are needed")
     _, M = bootstrap_design(frame_ids, n_resamples=params.n_resamples, seed=seed, design="scene",
                             strata=strata)
 
@@ -525,6 +529,8 @@ def evaluate_pfc(predictions: pa.Table, *, params: EvaluationParams = Evaluation
     _unit_interval(y, "pfc", what)
     p = _col(tbl, "prediction", what, dtype=float)
     object_ids, codes = _codes(objects)
+    if len(object_ids) < 2:
+        raise BadInput(f"{what}: {len(object_ids)} object; intervals resample objects, so at least 2 are needed")
     _, M = bootstrap_design(object_ids, n_resamples=params.n_resamples, seed=seed, design="pfc",
                             strata=strata)
 
