@@ -68,8 +68,11 @@ def build_params(cls: type, overrides: Mapping[str, Any] | None, where: str,
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(overrides) - set(fields))
     if unknown:
+        hints = [f"{u} is {g}.{u}" for u in unknown for g, f in fields.items()
+                 if dataclasses.is_dataclass(_default(f)) and u in {x.name for x in dataclasses.fields(_default(f))}]
         raise ValueError(f"params.{where}: unknown parameter(s) {', '.join(unknown)}; "
-                         f"known: {', '.join(sorted(fields)) or 'none'}")
+                         f"known: {', '.join(sorted(fields)) or 'none'}"
+                         + (f" (nested: {'; '.join(hints)})" if hints else ""))
     kwargs: dict[str, Any] = {}
     for name, value in overrides.items():
         if name == "gripper":

@@ -23,7 +23,7 @@ def test_nested_group_starts_from_its_default_and_validates():
         build_params(SceneForestParams, {"model": {"n_treez": 3}}, "forest")
     with pytest.raises(ValueError, match=r"params\.forest\.model: .*tau_p"):
         build_params(SceneForestParams, {"model": {"tau_p": 2.0}}, "forest")
-    with pytest.raises(ValueError, match=r"params\.forest: unknown parameter\(s\) n_trees"):
+    with pytest.raises(ValueError, match=r"params\.forest: unknown parameter\(s\) n_trees.*nested: n_trees is model\.n_trees"):
         build_params(SceneForestParams, {"n_trees": 3}, "forest")  # the old flat name says where it went
 
 
