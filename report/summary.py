@@ -62,6 +62,17 @@ def run_summary(store_root: str, result) -> str:
         if empty:
             listed = ", ".join(empty[:6]) + (" …" if len(empty) > 6 else "")
             lines.append(f"  no rows      [{s.name}] " + s.empty_note.message.format(n=len(empty), entries=listed))
+    if "grasp_coverage" in cur and rows("grasp_coverage"):  # each object short of grasps, and why
+        t = store.read_dataset("grasp_coverage", cur["grasp_coverage"],
+                               columns=["object_id", "n_sampled", "status", "reason"]).to_pylist()
+        short = [r for r in t if r["status"] in ("none", "few")]
+        if short:
+            lines.append(f"  coverage     {len(t) - len(short)} of {len(t)} objects covered; short of grasps:")
+            for r in short[:6]:
+                lines.append(f"    - {r['object_id']} ({r['n_sampled']}): {r['reason']}")
+            if len(short) > 6:
+                lines.append(f"    … {len(short) - 6} more: graspforge query --store {store_root} "
+                             "\"SELECT object_id, status, reason FROM grasp_coverage WHERE status <> 'covered'\"")
     lines += _model_lines(store, cur, result.manifest)
     computed = {k: v["computed"] for k, v in result.manifest["stages"].items()}
     lines.append("  computed     " + ", ".join(f"{k} {v}" for k, v in computed.items()))

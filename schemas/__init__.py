@@ -44,6 +44,7 @@ __all__ = [
     "FEATURE_SELECTION",
     "SUBSET_CURVE",
     "RECTANGLES",
+    "GRASP_COVERAGE",
     "DATASETS",
     "descriptors_schema",
     "disc_size",
@@ -672,11 +673,37 @@ RECTANGLES = DatasetSpec(
     ),
 )
 
+GRASP_COVERAGE = DatasetSpec(
+    name="grasp_coverage",
+    version="1.0",
+    format="parquet",
+    description="Grasps per usable object and, for objects with none or few, why (METHODS A2).",
+    schema=pa.schema(
+        [
+            ("object_id", pa.string()),
+            ("source", pa.string()),
+            ("n_grasps", pa.int64()),  # rows of grasps, every origin
+            ("n_sampled", pa.int64()),  # antipodal (sampled) grasps kept
+            # the sampler's counts, in the order a candidate pair is tested (null: not counted)
+            ("drawn", pa.int64()),
+            ("no_exit", pa.int64()),
+            ("too_thin", pa.int64()),  # closer than min_contact_dist
+            ("too_wide", pa.int64()),  # wider than the gripper's opening
+            ("outside_cone", pa.int64()),
+            ("antipodal", pa.int64()),
+            ("unique", pa.int64()),  # after de-duplication
+            ("checked", pa.int64()),  # collision-checked
+            ("status", pa.string()),  # covered | few | none | user only | not counted
+            ("reason", pa.string()),  # empty when covered
+        ]
+    ),
+)
+
 DATASETS: dict[str, DatasetSpec] = {
     s.name: s for s in (OBJECTS, GRASPS, ROBUSTNESS, PATCHES, PATCH_PAIRS, QUARANTINE, STABLE_POSES, FRAMES,
                         CANDIDATES, FRAME_DIAGNOSTICS, DESCRIPTORS, REPLICAS, REPLICA_PARAMS, CANDIDATE_LABELS,
                         PFC_PREDICTIONS, SCENE_PREDICTIONS, REPLICA_PREDICTIONS, METRICS, COMPARISONS,
-                        ACCEPTANCE, FEATURE_SELECTION, SUBSET_CURVE, RECTANGLES)
+                        ACCEPTANCE, FEATURE_SELECTION, SUBSET_CURVE, RECTANGLES, GRASP_COVERAGE)
 }
 
 

@@ -42,7 +42,7 @@ def test_every_dataset_is_committed_and_aligned(small):
     cur = store.current()["datasets"]
     # the mesh half and the patch-pair regression with its evaluation (no scenes: no scene model)
     assert set(cur) == {"objects", "grasps", "robustness", "patches", "patch_pairs", "quarantine",
-                        "pfc_predictions", "metrics", "comparisons", "acceptance"}
+                        "grasp_coverage", "pfc_predictions", "metrics", "comparisons", "acceptance"}
     assert result.manifest["dataset_stages"]["forest"]["status"] == "skipped"
     grasps = store.read_dataset("grasps", cur["grasps"])
     rob = store.read_dataset("robustness", cur["robustness"])

@@ -137,7 +137,7 @@ class _Candidates:
 
 
 def antipodal_candidates(mesh: trimesh.Trimesh, isect, index: np.ndarray, base: int,
-                         params: GraspParams) -> _Candidates:
+                         params: GraspParams, stats: dict | None = None) -> _Candidates:
     """Draw candidates ``index`` and keep the antipodal ones (no de-duplication, no collision).
 
     Parameters
@@ -149,6 +149,10 @@ def antipodal_candidates(mesh: trimesh.Trimesh, isect, index: np.ndarray, base: 
     base : int
         Stream base (``rng.integers(0, 2**63)`` of the call).
     params : GraspParams
+    stats : dict, optional
+        Counts added to (see :data:`COVERAGE_COUNTS`): candidates drawn, and why those that
+        failed did (no exit, thinner than ``min_contact_dist``, wider than the opening,
+        outside a friction cone), in that order of tests.
 
     Returns
     -------
@@ -196,6 +200,14 @@ def antipodal_candidates(mesh: trimesh.Trimesh, isect, index: np.ndarray, base: 
             & (np.einsum("ij,ij->i", v, inward) >= cos_half)
             & (np.einsum("ij,ij->i", v, n2) >= cos_half)
         )
+    if stats is not None:
+        hit = (tri2 >= 0) & exit_
+        thick = hit & (width >= params.min_contact_dist)
+        fits = thick & (width <= params.gripper.max_opening_m)
+        for k, n in (("drawn", len(index)), ("no_exit", int((~hit).sum())),
+                     ("too_thin", int((hit & ~thick).sum())), ("too_wide", int((thick & ~fits).sum())),
+                     ("outside_cone", int((fits & ~ok).sum())), ("antipodal", int(ok.sum()))):
+            stats[k] = stats.get(k, 0) + n
     return _Candidates(index[ok], c1[ok], c2[ok], n1[ok], n2[ok], v[ok])
 
 
@@ -287,9 +299,14 @@ def _grasp_table(object_id: str, origin: str, sample_index: np.ndarray, center, 
     }, GRASPS.schema)
 
 
+#: what :func:`sample_grasps` counts per object (``stats``), in the order a candidate is tested
+COVERAGE_COUNTS = ("drawn", "no_exit", "too_thin", "too_wide", "outside_cone", "antipodal",
+                   "unique", "checked", "kept")
+
+
 def sample_grasps(mesh: trimesh.Trimesh, *, object_id: str,
                   params: GraspParams = GraspParams(),
-                  rng: np.random.Generator) -> pa.Table:
+                  rng: np.random.Generator, stats: dict | None = None) -> pa.Table:
     """Sample collision-free antipodal grasps of one object (METHODS A2).
 
     Parameters
@@ -300,6 +317,9 @@ def sample_grasps(mesh: trimesh.Trimesh, *, object_id: str,
     params : GraspParams
     rng : numpy.random.Generator
         Exactly one draw (``integers(0, 2**63)``) is taken.
+    stats : dict, optional
+        Filled with the counts of :data:`COVERAGE_COUNTS` (candidates drawn, each rejection,
+        antipodal, after de-duplication, collision-checked, kept); the draws do not depend on it.
 
     Returns
     -------
@@ -318,6 +338,8 @@ def sample_grasps(mesh: trimesh.Trimesh, *, object_id: str,
     base = int(rng.integers(0, 2**63))
     isect = intersector(mesh)
     per_round = params.oversample * params.n_grasps
+    counts: dict = {}
+    uniq = None
     parts: list[_Candidates] = []
     checked = 0            # deduplicated candidates already collision-checked (prefix)
     kept_parts: list[tuple[_Candidates, np.ndarray, np.ndarray, np.ndarray]] = []
@@ -325,7 +347,7 @@ def sample_grasps(mesh: trimesh.Trimesh, *, object_id: str,
     collider = None
     for r in range(params.max_rounds):
         idx = np.arange(r * per_round, (r + 1) * per_round, dtype=np.int64)
-        parts.append(antipodal_candidates(mesh, isect, idx, base, params))
+        parts.append(antipodal_candidates(mesh, isect, idx, base, params, counts))
         allc = _Candidates.concat(parts)
         uniq = allc.take(_dedup(allc, params.dedup_alpha, params.dedup_threshold))
         # Earlier candidates' dedup decisions never change, so ``uniq[:checked]`` is stable.
@@ -356,6 +378,10 @@ def sample_grasps(mesh: trimesh.Trimesh, *, object_id: str,
         approach = np.zeros((0, 3))
     sel = slice(0, params.n_grasps)  # already in sample_index order
     kc = kc.take(sel)
+    if stats is not None:
+        stats.update({k: int(counts.get(k, 0)) for k in COVERAGE_COUNTS[:6]})
+        stats.update(unique=0 if uniq is None else len(uniq.index), checked=int(checked),
+                     kept=int(len(kc.index)))
     first, n_free, approach = first[sel], n_free[sel], approach[sel]
     return _grasp_table(object_id, "antipodal", kc.index, kc.center, kc.axis, approach,
                         np.linalg.norm(kc.c2 - kc.c1, axis=1), kc.c1, kc.c2, kc.n1, kc.n2,
@@ -455,12 +481,16 @@ def grasps_from_user(mesh: trimesh.Trimesh, table_: pa.Table, *, object_id: str,
 # -- the stage ---------------------------------------------------------------------------------
 def run(entry, mesh, user_grasps, *, params: GraspParams, rng):
     """The ``grasps`` stage: sampled antipodal pairs (if the entry samples) and user grasps."""
-    parts = []
+    from graspforge.stage import UnitOutput
+
+    parts, counts = [], {}
     if entry.sample_grasps:
-        parts.append(sample_grasps(mesh, object_id=entry.entry_id, params=params, rng=rng))
+        parts.append(sample_grasps(mesh, object_id=entry.entry_id, params=params, rng=rng, stats=counts))
     for origin, t in user_grasps:
         parts.append(grasps_from_user(mesh, t, object_id=entry.entry_id, origin=origin, params=params))
-    return pa.concat_tables(parts) if parts else GRASPS.empty()
+    table = pa.concat_tables(parts) if parts else GRASPS.empty()
+    # the sampler's counts go to the unit's notes: grasp_coverage turns them into a reason
+    return UnitOutput(table=table, info={"coverage": counts} if counts else {})
 
 
 def _declare():
@@ -471,9 +501,8 @@ def _declare():
                          "rng": Rng()},
                  outputs=("grasps",), params=GraspParams, version=1,
                  empty_note=Note("objects_without_grasps",
-                                 "{n} object(s) without a grasp: {entries} (wider than the gripper "
-                                 "opening everywhere, or thin walls under the first-exit rule: "
-                                 "try --set grasps.contact_rule=outermost)"),
+                                 "{n} object(s) without a grasp: {entries} (each one's reason: "
+                                 "SELECT object_id, reason FROM grasp_coverage WHERE status = 'none')"),
                  description="antipodal contact pairs sampled on the mesh, plus user grasps (METHODS A2)")
 
 
