@@ -4,7 +4,6 @@ on analytic shapes whose outcome is known before sampling: a small box (graspabl
 wider than the Franka's 8 cm opening, and a thin-walled cup under the first-exit rule."""
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import trimesh
 
@@ -55,7 +54,7 @@ def test_every_object_has_a_row_whose_counts_add_up(coverage):
 def test_the_reason_follows_the_geometry(coverage):
     rows, res = coverage
     small, wide, cup = rows["box_small"], rows["box_wide"], rows["cup"]
-    assert small["status"] == "few" and small["n_sampled"] == 30 and small["reason"].startswith("30 kept")
+    assert small["status"] == "few" and small["n_sampled"] == 30 and small["reason"].startswith("30 kept of")
     # every pair across a 20 cm cube is wider than the 8 cm opening
     assert wide["status"] == "none" and wide["n_sampled"] == 0
     assert wide["antipodal"] == 0 and wide["too_wide"] > 0.75 * wide["drawn"]  # a few pairs cut a corner
@@ -74,4 +73,5 @@ def test_reasons_of_hand_made_counts():
     collide = {**base, "antipodal": 40, "unique": 30, "checked": 30, "outside_cone": 60}
     assert coverage_reason(collide).startswith("every approach collides: 30 of 30")
     assert coverage_reason({**base, "drawn": 0}) == "no candidate was drawn"
-    assert np.isscalar(len(coverage_reason({**collide, "kept": 5})))
+    few = coverage_reason({**collide, "kept": 5})
+    assert few.startswith("5 kept of 100 candidate pairs; lost: outside the friction cones 60, every approach collides 25")

@@ -61,8 +61,13 @@ def coverage_reason(c: dict) -> str:
     if c.get("kept", 0) == 0:
         return (f"every approach collides: {c.get('checked', 0)} of {c.get('unique', 0)} distinct "
                 f"antipodal pairs checked with the gripper, none has a free approach")
-    return (f"{c['kept']} kept of {c.get('unique', 0)} distinct antipodal pairs "
-            f"({c['antipodal']} antipodal of {drawn} drawn)")
+    losses = {"every approach collides": c.get("checked", 0) - c["kept"],
+              "wider than the opening": c.get("too_wide", 0),
+              "closer than min_contact_dist": c.get("too_thin", 0),
+              "outside the friction cones": c.get("outside_cone", 0),
+              "no exit": c.get("no_exit", 0)}
+    listed = ", ".join(f"{k} {v}" for k, v in sorted(losses.items(), key=lambda kv: -kv[1]) if v)
+    return f"{c['kept']} kept of {drawn} candidate pairs; lost: {listed}"
 
 
 def run(objects: pa.Table, grasps: pa.Table, grasp_notes: list[dict], *,
