@@ -1,6 +1,11 @@
 """Test helpers: paths of the real data in ../shared/data, small catalogs, store comparison."""
 from __future__ import annotations
 
+import contextlib
+import logging
+import os
+import socket
+
 import shutil
 from pathlib import Path
 
@@ -52,3 +57,34 @@ def dataset_files(store: Path) -> dict[str, bytes]:
     return out
 
 
+@contextlib.contextmanager
+def moto_s3(bucket: str):
+    """A moto S3 server on 127.0.0.1 with one ``bucket``; endpoint and credentials in
+    ``os.environ`` while it runs (what s3fs/botocore read in this process, its subprocesses and
+    the Dask workers started after). Yields ``(env, storage_options)``. s3fs and moto are dev
+    dependencies: a missing one fails the tests, it never skips them."""
+    import fsspec
+    import moto.server
+
+    logging.getLogger("werkzeug").setLevel(logging.ERROR)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = moto.server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    server.start()
+    endpoint = f"http://127.0.0.1:{port}"
+    env = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing",
+           "AWS_DEFAULT_REGION": "us-east-1", "AWS_ENDPOINT_URL_S3": endpoint}
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        options = {"endpoint_url": endpoint, "key": "testing", "secret": "testing"}
+        fsspec.filesystem("s3", skip_instance_cache=True, **options).mkdir(bucket)
+        yield env, options
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        server.stop()

@@ -11,8 +11,6 @@ completes to the clean result.
 from __future__ import annotations
 
 import json
-import logging
-import os
 import socket
 import subprocess
 import sys
@@ -20,14 +18,11 @@ import textwrap
 
 import pytest
 
-pytest.importorskip("s3fs")
-moto_server = pytest.importorskip("moto.server")
-
-from graspforge.pipeline.catalog import Catalog  # noqa: E402
-from graspforge.pipeline.query import QueryError, run_query  # noqa: E402
-from graspforge.pipeline.runner import RunOptions, StoreLocked, run_pipeline  # noqa: E402
-from graspforge.pipeline.store import Store  # noqa: E402
-from tests.helpers import REPO, dataset_files, write_catalog, ycb  # noqa: E402
+from graspforge.pipeline.catalog import Catalog
+from graspforge.pipeline.query import QueryError, run_query
+from graspforge.pipeline.runner import RunOptions, StoreLocked, run_pipeline
+from graspforge.pipeline.store import Store
+from tests.helpers import REPO, dataset_files, moto_s3, write_catalog, ycb
 
 BUCKET = "graspforge-test"
 URL = f"s3://{BUCKET}/store"
@@ -35,37 +30,12 @@ MESHES = {"011_banana": ycb("011_banana"), "061_foam_brick": ycb("061_foam_brick
 PARAMS = {"grasps": {"n_grasps": 10}}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def s3():
     """A moto S3 server on 127.0.0.1 with one bucket; endpoint and credentials in os.environ
     (what s3fs/botocore read in this process, its subprocesses and the workers started after)."""
-    logging.getLogger("werkzeug").setLevel(logging.ERROR)
-    port = _free_port()
-    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-    server.start()
-    env = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing",
-           "AWS_DEFAULT_REGION": "us-east-1", "AWS_ENDPOINT_URL_S3": f"http://127.0.0.1:{port}"}
-    saved = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    try:
-        import fsspec
-
-        fs = fsspec.filesystem("s3", skip_instance_cache=True)
-        fs.mkdir(BUCKET)
+    with moto_s3(BUCKET) as (env, _):
         yield env
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-        server.stop()
 
 
 @pytest.fixture(scope="module")

@@ -2,15 +2,13 @@
 (moto's server on loopback, through s3fs, as in tests/test_object_store.py)."""
 from __future__ import annotations
 
-import logging
-import os
-import socket
 import uuid
 
 import pytest
 
 from graspforge.pipeline.backends import FsspecBackend, LocalBackend
 from graspforge.pipeline.store import Store
+from tests.helpers import moto_s3
 from tests.store_backend_checks import SCHEMA, BackendChecks
 
 BUCKET = "graspforge-backend-checks"
@@ -32,41 +30,12 @@ class TestLocalBackend(BackendChecks):
         assert Store(f"file://{tmp_path}/s").root == Store(tmp_path / "s").root == (tmp_path / "s").resolve()
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def s3():
-    """A moto S3 server on 127.0.0.1 with one bucket (started once for the module). The
-    endpoint is passed as storage options too, so no cached s3fs instance of another module's
-    server is reused."""
-    pytest.importorskip("s3fs")
-    moto_server = pytest.importorskip("moto.server")
-    logging.getLogger("werkzeug").setLevel(logging.ERROR)
-    port = _free_port()
-    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-    server.start()
-    endpoint = f"http://127.0.0.1:{port}"
-    env = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing",
-           "AWS_DEFAULT_REGION": "us-east-1", "AWS_ENDPOINT_URL_S3": endpoint}
-    saved = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    try:
-        import fsspec
-
-        options = {"endpoint_url": endpoint, "key": "testing", "secret": "testing"}
-        fsspec.filesystem("s3", skip_instance_cache=True, **options).mkdir(BUCKET)
+    """A moto S3 server with one bucket (once for the module); its endpoint is passed as
+    storage options too, so no cached s3fs instance of another module's server is reused."""
+    with moto_s3(BUCKET) as (_, options):
         yield options
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-        server.stop()
 
 
 class TestS3Backend(BackendChecks):
