@@ -28,6 +28,9 @@ params:
     n_grasps: 200
   robustness:
     profile: dexnet2016
+  # the physics check (METHODS A6) is off here: it adds ~30 s of wall time on 2 cores (the
+  # mug's convex decomposition alone takes ~20 s). Turn it on with
+  # `convex_parts: {enabled: true}` (catalog/study.yaml does).
   candidates:
     n_candidates: 30
   replicas:

@@ -29,6 +29,10 @@ params:
     n_grasps: 200
   robustness:
     profile: dexnet2016
+  convex_parts:
+    enabled: true                     # the physics check (METHODS A6): CoACD parts, then grasp_sim
+  grasp_sim:
+    n_per_object: 32                  # ~1 min more on 2 cores (CoACD of the mug is the slow part)
   candidates:
     n_candidates: 30
   replicas:

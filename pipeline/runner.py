@@ -331,6 +331,38 @@ def _assembly_key(spec: schemas.DatasetSpec, version: str) -> str:
     return digest({"assembled": spec.name, "major": spec.major, "version": version})
 
 
+def committed_units(store: Store, name: str, version: str | None = None) -> dict[str, str]:
+    """The units a committed version of dataset ``name`` was assembled from.
+
+    Parameters
+    ----------
+    store : Store
+    name : str
+    version : str, optional
+        A version the runner assembled (a run manifest's ``outputs[name]["version"]``);
+        default the current one.
+
+    Returns
+    -------
+    dict of str to str
+        ``entry_id → unit key`` (read a unit with ``store.read_unit_arrays(stage, key)``);
+        empty when nothing is committed or the version's record is missing or does not hash
+        back to the version's name.
+    """
+    spec = schemas.DATASETS[name]
+    if version is None:
+        version = (store.current().get("datasets", {}).get(name) or {}).get("version")
+    if not version:
+        return {}
+    rec = store.unit_marker(_ASSEMBLED, _assembly_key(spec, str(version)))
+    if rec is None or rec.get("status") != "ok":
+        return {}
+    units = [(str(e), str(k)) for e, k in rec.get("units", [])]
+    if digest({"dataset": name, "schema": spec.version, "units": units})[:20] != str(version):
+        return {}
+    return dict(units)
+
+
 def _committed_rows(store: Store, spec: schemas.DatasetSpec, ok: list[tuple[str, str]]):
     """Where the rows of the units of ``ok`` already lie in the committed version of the
     dataset: ``(info, {(entry_id, key): (start, rows)}, total rows)``, or None.

@@ -10,6 +10,8 @@ Sections (each only when the run has its data; otherwise the page says "not in t
 
 1. Run summary: id, catalog, seed, package versions, per-stage units/cached/computed/quarantined
    and median unit time, datasets written, quarantine.
+   Then, when the run wrote ``objects``, "Objects and their grasps" (report/mesh_figures.py: each
+   object ray-cast with a sample of its grasps coloured by PFC, and the objects short of grasps).
 2. Frames (``frame_diagnostics``, ``frames``, ``candidates``, ``candidate_labels``; only when the run
    has frames or frame diagnostics, and the later sections are numbered on): "look before you
    read". The frames per source (count, flagged, median candidates) and every flagged frame with
@@ -34,6 +36,8 @@ Sections (each only when the run has its data; otherwise the page says "not in t
 6. Patch-pair regression (``pfc_predictions``, ``metrics`` path ``"pfc"``): MAE and weighted AUC
    per model next to the figures of papers/003, residuals of the forest, prediction timing.
 7. Feature screening (``feature_selection``, ``subset_curve``): pool contraction, J(k), CPI.
+8. Physical check of grasps (``grasp_sim``, report/physics.py; only when the physics check ran,
+   METHODS A6): PFC against simulated success, its AUC with an interval, failure modes by object.
 
 Documented choices
 ------------------
@@ -953,6 +957,64 @@ def _comparisons_table(comp) -> str:
               "within each family; highlighted rows have Holm p &lt; 0.05.</p>")
 
 
+_LOWER_IS_BETTER = {"brier", "mae", "ece_width", "ece_freq"}
+_COMPARE_LABEL = {"brier": "Brier", "accuracy": "accuracy", "roc_auc": "per-scene ROC-AUC", "mae": "MAE"}
+
+
+def _better_than_reference(comp) -> list[tuple[str, str, float, float]]:
+    """(model, metric, mean difference, Holm p) of the comparisons where the model is better than
+    the reference with Holm p < 0.05 (lower Brier/MAE, higher accuracy/AUC)."""
+    out = []
+    for r in comp.itertuples():
+        if not (_isnum(r.p_holm) and r.p_holm < 0.05 and _isnum(r.mean_difference)):
+            continue
+        d = float(r.mean_difference)
+        if (d < 0) if r.metric in _LOWER_IS_BETTER else (d > 0):
+            out.append((str(r.model), str(r.metric), d, float(r.p_holm)))
+    return out
+
+
+def _headline(met, comp) -> str:
+    """The headline model's AUC and Brier beside every other model's, and the plain verdict of
+    the Holm-adjusted paired tests against it."""
+    ref = str(comp["reference"].iloc[0]) if comp is not None and not comp.empty else "forest"
+    clean = met[met["condition"] == "clean"] if met is not None else None
+    if clean is None or clean.empty or ref not in set(clean["model"]):
+        return ""
+    rows = []
+    for model in sorted(set(clean["model"]), key=_model_key):
+        mm = clean[clean["model"] == model]
+        row = [model]
+        for k in ("roc_auc", "brier"):
+            r = mm[mm["metric"] == k]
+            row.append(_ci(*r.iloc[0][["value", "ci_low", "ci_high"]]) if len(r) else "–")
+        for k in ("roc_auc", "brier"):
+            c = comp[(comp["model"] == model) & (comp["metric"] == k)] if comp is not None else []
+            row.append(f"{float(c.iloc[0].mean_difference):+.3f} (Holm p {_p(c.iloc[0].p_holm)})"
+                       if len(c) else ("reference" if model == ref else "–"))
+        rows.append(row)
+    table = _table(["model", "ROC-AUC [95 %]", "Brier [95 %]", "Δ per-scene AUC vs " + ref,
+                    "Δ Brier vs " + ref], rows, num_cols={1, 2, 3, 4})
+    better = _better_than_reference(comp) if comp is not None and not comp.empty else []
+    if comp is None or comp.empty:
+        verdict = f"No paired comparisons against {ref} were computed."
+    elif better:
+        by_model: dict[str, list[str]] = {}
+        for m, k, d, p in better:
+            by_model.setdefault(m, []).append(f"{_COMPARE_LABEL.get(k, k)} ({d:+.3f}, Holm p = {_p(p)})")
+        verdict = (f"Significantly better than the headline model {ref} (Holm-adjusted p < 0.05): "
+                   + "; ".join(f"{m} on " + ", ".join(v) for m, v in sorted(by_model.items(), key=lambda kv: _model_key(kv[0])))
+                   + ".")
+    else:
+        verdict = (f"No model is significantly better than the headline model {ref} on any compared "
+                   "metric (Holm-adjusted p ≥ 0.05 for every paired test).")
+    return ("<h3>Headline model against the baselines</h3>" + f'<p class="verdict"><b>{_e(verdict)}</b></p>'
+            + table + '<p class="note">Intervals: 95 % cluster-bootstrap (scenes). Δ: mean over scenes of '
+            "(model − " + _e(ref) + ") of the per-scene metric, paired two-sided sign-flip test, Holm within "
+            "each metric; per-scene AUC uses the scenes that hold both classes. Lower Brier and higher AUC "
+            "are better.</p>")
+
+
 def _scene(run: _Run) -> str:
     preds = run.table("scene_predictions")
     met = run.metrics("scene")
@@ -960,6 +1022,8 @@ def _scene(run: _Run) -> str:
         return _absent("Scene classifier (no scene_predictions or scene metrics; a mesh-only run has none)")
     out = []
     models = sorted(set(preds["model"]) if preds is not None else set(met["model"]), key=_model_key)
+    comp_all = run.table("comparisons")
+    out.append(_headline(met, None if comp_all is None else comp_all[comp_all["path"] == "scene"]))
     out.append("<h3>Metrics (clean frames), 95 % cluster-bootstrap intervals</h3>")
     if met is not None and (met["condition"] == "clean").any():
         mmodels = sorted(set(met.loc[met["condition"] == "clean", "model"]), key=_model_key)
@@ -1333,6 +1397,10 @@ def _cpi_vs_marginal(main, marginal) -> str:
 
 def _page(run: _Run) -> str:
     sections = [("summary", "Run summary", lambda: _summary(run))]
+    if run.has("objects"):  # report/mesh_figures.py (imported here: it imports this module's helpers)
+        from graspforge.report.mesh_figures import objects_section
+
+        sections.append(("objects", "Objects and their grasps", lambda: objects_section(run)))
     if run.has("frames") or run.has("frame_diagnostics"):  # a mesh-only run has no frames section
         sections.append(("gallery", "Frames", lambda: _frames(run)))
     sections += [("scene", "Scene classifier", lambda: _scene(run)),
@@ -1340,6 +1408,10 @@ def _page(run: _Run) -> str:
                  ("robustness", "Robustness by perturbation condition", lambda: _robustness(run)),
                  ("pfc", "Patch-pair regression", lambda: _pfc(run)),
                  ("screening", "Feature screening", lambda: _screening(run))]
+    if run.has("grasp_sim") and len(run.table("grasp_sim")):  # report/physics.py (METHODS A6), imported here like mesh_figures
+        from graspforge.report.physics import physics_section
+
+        sections.append(("physics", "Physical check of grasps", lambda: physics_section(run)))
     sections = [(a, f"{i}. {t}", f) for i, (a, t, f) in enumerate(sections, 1)]
     body = "".join(_section(a, t, f) for a, t, f in sections)
     nav = "".join(f'<a href="#{a}">{_e(t)}</a>' for a, t, _ in sections)

@@ -45,6 +45,8 @@ __all__ = [
     "SUBSET_CURVE",
     "RECTANGLES",
     "GRASP_COVERAGE",
+    "CONVEX_PARTS",
+    "GRASP_SIM",
     "DATASETS",
     "descriptors_schema",
     "disc_size",
@@ -177,15 +179,16 @@ OBJECTS = DatasetSpec(
 
 GRASPS = DatasetSpec(
     name="grasps",
-    version="1.0",
+    version="1.1",
     format="parquet",
     description="Antipodal (or user-supplied) parallel-jaw grasps in the object frame (METHODS A2).",
     schema=pa.schema(
         [
-            ("grasp_id", pa.int64()),  # 63-bit hash of (object_id, origin, sample index)
+            ("grasp_id", pa.int64()),  # 63-bit hash of (object_id, origin or "antipodal/outermost", sample index)
             ("object_id", pa.string()),
             ("origin", pa.string()),  # "antipodal" or the name of a kind: grasps source
             ("sample_index", pa.int64()),  # candidate index (sampled) or row index (user)
+            ("contact_rule", pa.string()),  # "first_exit" or "outermost" (sampled, METHODS A2); "jaws" (user)
             ("center", VEC3),  # midpoint of c1 and c2, m
             ("axis", VEC3),  # unit closing axis v, from c1 toward c2
             ("approach", VEC3),  # unit approach direction, perpendicular to axis
@@ -675,7 +678,7 @@ RECTANGLES = DatasetSpec(
 
 GRASP_COVERAGE = DatasetSpec(
     name="grasp_coverage",
-    version="1.0",
+    version="1.1",
     format="parquet",
     description="Grasps per usable object and, for objects with none or few, why (METHODS A2).",
     schema=pa.schema(
@@ -684,11 +687,13 @@ GRASP_COVERAGE = DatasetSpec(
             ("source", pa.string()),
             ("n_grasps", pa.int64()),  # rows of grasps, every origin
             ("n_sampled", pa.int64()),  # antipodal (sampled) grasps kept
-            # the sampler's counts, in the order a candidate pair is tested (null: not counted)
+            # the sampler's counts, per candidate pair (draw × contact rule), in the order a
+            # pair is tested (null: not counted)
             ("drawn", pa.int64()),
-            ("no_exit", pa.int64()),
-            ("too_thin", pa.int64()),  # closer than min_contact_dist
+            ("no_exit", pa.int64()),  # no second contact
             ("too_wide", pa.int64()),  # wider than the gripper's opening
+            ("blocked", pa.int64()),  # a jaw of the open gripper would start inside the body
+            ("too_thin", pa.int64()),  # closer than min_contact_dist
             ("outside_cone", pa.int64()),
             ("antipodal", pa.int64()),
             ("unique", pa.int64()),  # after de-duplication
@@ -699,11 +704,46 @@ GRASP_COVERAGE = DatasetSpec(
     ),
 )
 
+CONVEX_PARTS = DatasetSpec(
+    name="convex_parts",
+    version="1.0",
+    format="parquet",
+    description="Approximate convex decomposition (CoACD) of each mesh, for the physics check (METHODS A6).",
+    schema=pa.schema(
+        [
+            ("object_id", pa.string()),
+            ("part_index", pa.int32()),
+            ("n_vertices", pa.int32()),  # vertices of the part (its convex hull is the collider)
+            ("volume_m3", pa.float64()),  # volume of the part's convex hull
+        ]
+    ),
+)
+
+GRASP_SIM = DatasetSpec(
+    name="grasp_sim",
+    version="1.0",
+    format="parquet",
+    description="Simulated grasp outcome in MuJoCo: close, lift, shake (METHODS A6).",
+    schema=pa.schema(
+        [
+            ("grasp_id", pa.int64()),
+            ("object_id", pa.string()),
+            ("origin", pa.string()),  # "antipodal" or the user-grasp source
+            ("success", pa.bool_()),  # the object still touches both pads after the shake
+            ("failure_mode", pa.string()),  # none | collision | missed | slipped | dropped
+            ("displacement_m", pa.float64()),  # object translation in the hand, closure -> end; NaN if not closed
+            ("rotation_rad", pa.float64()),  # object rotation in the hand, closure -> end; NaN if not closed
+            ("mass_kg", pa.float64()),  # simulated object mass
+        ]
+    ),
+)
+
 DATASETS: dict[str, DatasetSpec] = {
     s.name: s for s in (OBJECTS, GRASPS, ROBUSTNESS, PATCHES, PATCH_PAIRS, QUARANTINE, STABLE_POSES, FRAMES,
                         CANDIDATES, FRAME_DIAGNOSTICS, DESCRIPTORS, REPLICAS, REPLICA_PARAMS, CANDIDATE_LABELS,
                         PFC_PREDICTIONS, SCENE_PREDICTIONS, REPLICA_PREDICTIONS, METRICS, COMPARISONS,
-                        ACCEPTANCE, FEATURE_SELECTION, SUBSET_CURVE, RECTANGLES, GRASP_COVERAGE)
+                        ACCEPTANCE, FEATURE_SELECTION, SUBSET_CURVE, RECTANGLES, GRASP_COVERAGE,
+                        CONVEX_PARTS, GRASP_SIM)
 }
 
 

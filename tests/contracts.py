@@ -90,6 +90,9 @@ PARAMS = {
     "forest": {"n_trees": 8, "trees_per_task": 4, "n_folds": 3, "ablations": [],
                "baselines": ["logistic"]},
     "evaluation": {"n_resamples": 50},
+    # the physics check is off by default: on here, so its stages' contracts run the real path
+    "convex_parts": {"enabled": True},
+    "grasp_sim": {"n_per_object": 2},
 }
 
 

@@ -147,13 +147,16 @@ def test_no_held_out_scene_reaches_fitting(run2):
         for part in ("fit", "val"):
             assert not ({frame_of[c] for c in sp[part]} & tf), part
     fit_sets = [set(sp["fit"]) for sp in res.splits]
+    train_sets = [set(sp["fit"]) | set(sp["val"]) for sp in res.splits]
     trees = [it for it in log if it[0] == "trees"]
     bases = [it for it in log if it[0] == "baseline"]
     assert trees and bases
     for it in trees:
         rows = set(cid[it[1]])
-        # a chunk of trees fits either one fold's fitting part or the final model (all rows)
-        assert rows in fit_sets or rows == set(cid), "tree rows are not a fitting part"
+        # a chunk of trees fits one fold's fitting part (calibration forest), its whole training
+        # part (the refitted scoring forest) or the final model (all rows)
+        assert rows in fit_sets or rows in train_sets or rows == set(cid), \
+            "tree rows are not a fitting or training part"
     for _, name, train, test, *_ in bases:
         assert not ({frame_of[c] for c in cid[train]} & {frame_of[c] for c in cid[test]}), name
 

@@ -130,8 +130,8 @@ def test_tables_follow_schemas_and_fixed_order():
     assert m["metric"] == SCENE_ORDER * 3
     assert set(m["path"]) == {"scene"} and set(m["condition"]) == {"clean"}
     c = out["comparisons"].to_pydict()
-    assert c["family"] == ["scene:brier"] * 2 + ["scene:accuracy"] * 2
-    assert c["model"] == ["logistic", "svm_rbf"] * 2
+    assert c["family"] == ["scene:brier"] * 2 + ["scene:accuracy"] * 2 + ["scene:roc_auc"] * 2
+    assert c["model"] == ["logistic", "svm_rbf"] * 3
     a = out["acceptance"].to_pydict()
     assert a["model"] == [x for x in ("forest", "logistic", "svm_rbf") for _ in range(3)]
     assert a["threshold"] == [0.60, 0.72, 0.82] * 3
@@ -270,6 +270,30 @@ def test_perfect_model_auc_one_and_small_holm_adjusted_p():
     assert r["p_holm"] == pytest.approx(2 * r["p_value"]) and r["p_holm"] < 0.01
     for row in rows.values():
         assert row["p_holm"] >= row["p_value"]
+
+
+def test_per_scene_auc_comparison_by_hand():
+    # scenes A-C as in the hand table, plus D with positives only (no AUC: left out)
+    frame = ["A", "A", "B", "B", "C", "C", "D", "D"]
+    label = [1, 0, 1, 0, 1, 0, 1, 1]
+    forest = [0.9, 0.2, 0.6, 0.7, 0.4, 0.1, 0.3, 0.8]
+    t = scene_table(frame, np.arange(8) + 1, label, {"forest": forest, "coin": [0.5] * 8})
+    out = evaluate_scene(t, None, params=FAST, seed=0)
+    r = {c["metric"]: c for c in out["comparisons"].to_pylist()}["roc_auc"]
+    # per-scene AUC: forest 1, 0, 1; coin 1/2 (ties) in each -> d = -1/2, +1/2, -1/2
+    assert r["family"] == "scene:roc_auc" and r["n_clusters"] == 3
+    assert r["mean_difference"] == pytest.approx(-1 / 6)
+    # exact: 8 sign patterns of (±1/2)^3, |Σ| >= 1/2 for all of them
+    assert r["exact"] and r["p_value"] == pytest.approx(1.0)
+
+
+def test_sign_flip_of_differences_summing_to_zero_is_one():
+    from graspforge.stages.models import statistics as st
+
+    for d in ([-0.5, 0.0, 0.0, 0.5], [0.25, -0.25, 0.5, -0.5]):
+        assert st.sign_flip_test(np.array(d)).p_value == 1.0
+    r = st.sign_flip_test(np.array([0.5, -0.5] * 20), max_exact=10, rng=np.random.default_rng(0))
+    assert r.p_value == 1.0 and r.method == "monte_carlo"
 
 
 def test_comparison_errors():
@@ -479,3 +503,38 @@ def test_params_json_round_trip():
     p = EvaluationParams(acceptance_thresholds=[0.5, 0.9], scene_comparison_metrics=["brier"])
     assert p.acceptance_thresholds == (0.5, 0.9)
     assert EvaluationParams.from_json(p.to_json()) == p
+
+
+# --------------------------------------------------------------------------------------------
+# the report's plain verdict on the comparisons (report/html.py, scene section)
+# --------------------------------------------------------------------------------------------
+
+def test_report_states_when_a_baseline_is_significantly_better():
+    import pandas as pd
+    from graspforge.report.html import _headline
+
+    t = random_scene(seed=4, models=("forest", "xgboost", "logistic"))
+    out = evaluate_scene(t, None, params=FAST, seed=0)
+    met = out["metrics"].to_pandas()
+    comp = out["comparisons"].to_pandas()
+    html = _headline(met, comp)
+    for model in ("forest", "xgboost", "logistic"):   # AUC and Brier with intervals, every model
+        for k in ("roc_auc", "brier"):
+            r = met[(met.model == model) & (met.metric == k)].iloc[0]
+            assert f"{r.value:.3f} [{r.ci_low:.3f}, {r.ci_high:.3f}]" in html
+    assert "No model is significantly better than the headline model forest" in html
+    # xgboost significantly lower Brier (better), logistic significantly higher (worse)
+    comp = pd.DataFrame([
+        {"path": "scene", "family": "scene:brier", "model": "xgboost", "reference": "forest",
+         "metric": "brier", "mean_difference": -0.02, "p_value": 0.001, "p_holm": 0.002,
+         "n_clusters": 12, "exact": True},
+        {"path": "scene", "family": "scene:brier", "model": "logistic", "reference": "forest",
+         "metric": "brier", "mean_difference": 0.03, "p_value": 0.001, "p_holm": 0.002,
+         "n_clusters": 12, "exact": True},
+        {"path": "scene", "family": "scene:roc_auc", "model": "logistic", "reference": "forest",
+         "metric": "roc_auc", "mean_difference": 0.05, "p_value": 0.2, "p_holm": 0.4,
+         "n_clusters": 10, "exact": True}])
+    html = _headline(met, comp)
+    assert ("Significantly better than the headline model forest (Holm-adjusted p &lt; 0.05): "
+            "xgboost on Brier (-0.020, Holm p = 0.002).") in html
+    assert "logistic on" not in html and "+0.050 (Holm p 0.400)" in html

@@ -227,13 +227,55 @@ def test_isotonic_calibration_lowers_ece():
     before, after = _ece(score[20000:], y[20000:]), _ece(p_cal, y[20000:])
     assert before > 0.08 and after < 0.02 and after < before / 4
     assert p_cal.min() >= 0 and p_cal.max() <= 1
-    # Same map as scikit-learn's own predict (out_of_bounds="clip"), outside the range too.
+    # Close to scikit-learn's isotonic step map (it interpolates between its blocks' centroids)
     from sklearn.isotonic import IsotonicRegression
 
     iso = IsotonicRegression(y_min=0, y_max=1, out_of_bounds="clip").fit(score[:20000],
                                                                           y[:20000])
-    q = np.r_[-1.0, 0.0, score[20000:20500], 1.0, 2.0]
-    np.testing.assert_allclose(apply_calibration(cal, q), iso.predict(q), atol=1e-12)
+    q = np.r_[0.0, score[20000:20500], 1.0]
+    assert np.mean(np.abs(apply_calibration(cal, q) - iso.predict(q))) < 0.02
+
+
+def _auc(y, p):
+    from sklearn.metrics import roc_auc_score
+
+    return roc_auc_score(y, p)
+
+
+def test_calibration_keeps_the_raw_ranking_exactly():
+    """Isotonic plateaus tie scores (the step map lost AUC); the map must be strictly increasing."""
+    rng = np.random.default_rng(3)
+    n = 400
+    raw = rng.random(n)
+    y = (rng.random(n) < 0.2 + 0.5 * raw).astype(int)
+    cal = fit_calibration(raw[:150], y[:150])           # few rows: long plateaus
+    assert np.all(np.diff(cal.x_thresholds) > 0) and np.all(np.diff(cal.y_thresholds) > 0)
+    test = raw[150:]
+    p = apply_calibration(cal, test)
+    assert np.unique(p).size == np.unique(test).size          # no new ties
+    np.testing.assert_array_equal(np.argsort(p, kind="stable"), np.argsort(test, kind="stable"))
+    assert _auc(y[150:], p) == _auc(y[150:], test)              # Spearman 1, AUC unchanged
+    ends = apply_calibration(cal, np.array([0.0, 1e-9, 1.0 - 1e-9, 1.0]))
+    assert np.all(np.diff(ends) > 0) and 0.0 <= ends[0] and ends[-1] <= 1.0
+    # the plateau map of plain isotonic regression does tie them (what this guards against)
+    from sklearn.isotonic import IsotonicRegression
+
+    iso = IsotonicRegression(y_min=0, y_max=1, out_of_bounds="clip").fit(raw[:150], y[:150])
+    assert np.unique(iso.predict(test)).size < np.unique(test).size
+    # tie_break=0: the centroid map, flat only outside the first and last centroids
+    flat = fit_calibration(raw[:150], y[:150], tie_break=0.0)
+    inner = (test > flat.x_thresholds[1]) & (test < flat.x_thresholds[-2])
+    assert np.unique(apply_calibration(flat, test[inner])).size == inner.sum()
+
+
+def test_calibration_of_one_class_or_one_block_still_keeps_ranking():
+    raw = np.array([0.1, 0.2, 0.3, 0.6, 0.9])
+    for y in (np.zeros(5), np.ones(5), np.array([1, 1, 0, 0, 0])):   # one PAV block each
+        p = apply_calibration(fit_calibration(raw, y), raw)
+        assert np.all(np.diff(p) > 0) and p.min() >= 0 and p.max() <= 1
+        np.testing.assert_allclose(p, y.mean(), atol=1e-5)             # ≈ the block's mean
+    with pytest.raises(ValueError):
+        fit_calibration(raw, np.zeros(5), tie_break=1.0)
 
 
 def test_acceptance_and_command_score_by_hand():
@@ -340,3 +382,56 @@ def test_corrupted_artifact_is_refused():
     del files["calibration.npz"]
     with pytest.raises(ValueError, match="missing calibration.npz"):
         forest_from_files(files)
+
+
+# --- the scene stage's fold models: calibrated on validation, refitted on train + validation -----
+
+
+def _scene_tables(n_scenes=12, per=30, seed=0):
+    import pyarrow as pa
+    from graspforge.schemas.descriptors import REGISTRY
+
+    rng = np.random.default_rng(seed)
+    n = n_scenes * per
+    cid = np.arange(n, dtype=np.int64) + 1000
+    frames = [f"scene_{i // per:03d}" for i in range(n)]
+    X = rng.normal(size=(n, len(REGISTRY))).astype(np.float32)
+    X[rng.random(X.shape) < 0.02] = np.nan
+    y = (X[:, 0] + 0.5 * X[:, 1] + rng.normal(scale=0.7, size=n) > 1.0)
+    desc = pa.table({"candidate_id": cid, "frame_id": frames,
+                     **{d.name: X[:, j] for j, d in enumerate(REGISTRY)}})
+    labels = pa.table({"candidate_id": cid, "frame_id": frames, "feasible": y,
+                       "object_id": [f"o{i % 3}" for i in range(n)]})
+    return desc, labels
+
+
+@pytest.mark.parametrize("refit", [True, False])
+def test_fold_forest_is_refitted_on_train_and_validation(refit):
+    from graspforge.stages.models import forest as sf
+    from graspforge.stages.models.balanced_forest import forest_from_trees
+
+    desc, labels = _scene_tables()
+    fp = ForestParams(n_trees=6, max_depth=6)
+    params = sf.SceneForestParams(n_folds=3, model=fp, baselines=(), trees_per_task=4, refit=refit)
+    res = sf.scene_forest(desc, labels, None, params=params, seed=5)
+    data = sf.feature_matrix(desc, labels)
+    X, y, cid = data["X"], data["y"], data["candidate_id"]
+    hard = sf.hard_negatives(y, data["frame_id"], data["object_id"])
+    pred = res.predictions.to_pandas()
+    pos = {c: i for i, c in enumerate(cid)}
+
+    def forest_on(rows, k):
+        med = sf._medians(X[rows])
+        trees = [fit_tree(sf._filled(X[rows], med), y[rows], hard[rows], params=fp, seed=int(s))
+                 for s in sf._seeds(5, k, fp.n_trees)]
+        return forest_from_trees(trees, n_features=X.shape[1], params=fp), med
+
+    for k, sp in enumerate(res.splits):
+        fit, val, test = (np.array([pos[c] for c in sp[p]]) for p in ("fit", "val", "test"))
+        cal_forest, med_fit = forest_on(fit, k)
+        cal = fit_calibration(predict_proba_fast(cal_forest.arrays, sf._filled(X[val], med_fit)), y[val])
+        scorer, med = forest_on(np.sort(np.r_[fit, val]), k) if refit else (cal_forest, med_fit)
+        raw = predict_proba_fast(scorer.arrays, sf._filled(X[test], med))
+        for model, want in (("forest_uncalibrated", raw), ("forest", apply_calibration(cal, raw))):
+            got = pred[(pred.model == model) & (pred.fold == k)].set_index("candidate_id").score
+            np.testing.assert_allclose(got.loc[cid[test]].to_numpy(), want, rtol=0, atol=1e-12)

@@ -121,8 +121,9 @@ def test_the_catalog_gives_flagged_and_unflagged_real_and_rendered_frames(data):
 def test_frames_section_comes_before_the_scene_section_and_is_numbered(built):
     text = built[2]
     assert 0 < text.index('<section id="gallery">') < text.index('<section id="scene">')
-    assert '<a href="#gallery">2. Frames</a>' in text and '<a href="#scene">3. Scene classifier</a>' in text
-    assert "<h2>2. Frames</h2>" in text
+    # the run wrote objects, so "2. Objects and their grasps" (report/mesh_figures.py) comes first
+    assert '<a href="#gallery">3. Frames</a>' in text and '<a href="#scene">4. Scene classifier</a>' in text
+    assert "<h2>3. Frames</h2>" in text
     assert 'class="section-error"' not in text
     _assert_offline(text)
 
@@ -132,7 +133,8 @@ def test_one_small_image_per_frame(built, data):
     imgs = _gallery_images(sec)
     # four frames: at most eight, so every frame is drawn, in frame_id order
     assert list(imgs) == sorted(data["index"]["frame_id"])
-    assert _figures(built[2]) == [f"frame:{f}" for f in imgs]  # the run has no other figure
+    # the frames are the run's only frame figures (the objects section draws "mesh_objects")
+    assert [f for f in _figures(built[2]) if f.startswith("frame:")] == [f"frame:{f}" for f in imgs]
     from PIL import Image
 
     for fid, (png, caption) in imgs.items():
@@ -184,7 +186,7 @@ def test_flagged_table_lists_exactly_the_flagged_rows(built, data):
 def test_gallery_renders_in_chromium_without_console_messages(built):
     dom, console = render_in_chromium(built[1])
     assert console == [], console
-    assert _rendered(dom) == (4, 4)
+    assert _rendered(dom) == (5, 5)  # 4 frames and the objects' picture
 
 
 def test_segments_have_the_opening_in_pixels_along_the_closing_axis(data):

@@ -1,4 +1,6 @@
 """Antipodal sampling, user grasps and gripper collision checks against analytic geometry."""
+import dataclasses
+
 import numpy as np
 import pyarrow as pa
 import pytest
@@ -8,6 +10,7 @@ from graspforge.schemas import GRASPS
 from graspforge.stages.common.randomness import hash_ids
 from graspforge.stages.common.tables import column_vec3
 from graspforge.stages.common.gripper import FRANKA_PANDA, GripperSpec, gripper_boxes, load_gripper
+from graspforge.stages.common.normals import NormalParams
 from graspforge.stages.mesh.grasps import GraspParams, grasps_from_user, sample_grasps
 
 REPO = __import__("pathlib").Path(__file__).resolve().parents[1]
@@ -198,7 +201,7 @@ def test_user_grasp_without_contact_and_empty_inputs():
     rob = label_robustness(cube, g, params=RobustnessParams(), rng=np.random.default_rng(0))
     assert rob.column("n_success").to_pylist() == [0]
     # empty inputs give empty, schema-exact outputs
-    tiny = trimesh.creation.box(extents=(0.005, 0.005, 0.005))  # narrower than min_contact_dist
+    tiny = trimesh.creation.box(extents=(0.001, 0.001, 0.001))  # narrower than min_contact_dist (2 mm)
     e = _sample(tiny, n_grasps=10, max_rounds=1)
     assert e.num_rows == 0 and e.schema.equals(GRASPS.schema)
     r0 = label_robustness(tiny, e, params=RobustnessParams(), rng=np.random.default_rng(0))
@@ -218,21 +221,93 @@ def test_grasp_params_accept_gripper_mapping():
         GraspParams(gripper={**m, "center_depth_m": 0.1})
 
 
-def test_outermost_rule_grasps_thin_walled_tubes_across_both_walls():
-    """A 2 mm-walled tube (outer diameter 64 mm): the first exit is the wall's inner side, too
-    close for min_contact_dist, so METHODS A2's literal rule finds (almost) nothing; the
-    outermost rule closes across the whole tube, as a parallel jaw does."""
-    r_out = 0.032
-    tube = trimesh.creation.annulus(r_min=0.030, r_max=r_out, height=0.05, sections=128)
-    first = _sample(tube, n_grasps=50, contact_rule="first_exit")
-    outer = _sample(tube, n_grasps=50, contact_rule="outermost")
-    assert first.num_rows <= 2
-    assert outer.num_rows >= 25
-    c1, c2 = column_vec3(outer, "c1"), column_vec3(outer, "c2")
-    # both contacts on the outer wall (radius r_out in the xy plane, faceting tolerance)
-    for c in (c1, c2):
-        assert np.allclose(np.linalg.norm(c[:, :2], axis=1), r_out, atol=1e-4)
-    chord_xy = np.linalg.norm((c2 - c1)[:, :2], axis=1)  # a chord of the outer circle
-    assert (chord_xy <= 2 * r_out + 1e-6).all() and np.median(chord_xy) > 0.05
-    with pytest.raises(ValueError, match="contact_rule"):
-        GraspParams(contact_rule="nearest")
+def _cup(radius=0.03, height=0.08, wall=0.003, sections=64) -> trimesh.Trimesh:
+    """A tube with a bottom (walls ``wall`` thick), open at the top."""
+    tube = trimesh.creation.annulus(r_min=radius - wall, r_max=radius, height=height, sections=sections)
+    bottom = trimesh.creation.cylinder(radius=radius - wall, height=wall, sections=sections)
+    bottom.apply_translation([0, 0, -0.5 * height + 0.5 * wall])
+    return trimesh.util.concatenate([tube, bottom])
+
+
+def _rules(g) -> np.ndarray:
+    return np.asarray(g.column("contact_rule").to_pylist())
+
+
+def test_thin_walled_tube_is_grasped_both_ways():
+    """A 2 mm-walled tube (outer diameter 64 mm). A2 as first written (first exit only, 1 cm
+    minimum) finds (almost) nothing; as revised, first-exit pairs pinch the wall (one contact
+    on each side of it) and outermost pairs close across the whole tube."""
+    r_in, r_out = 0.030, 0.032
+    tube = trimesh.creation.annulus(r_min=r_in, r_max=r_out, height=0.05, sections=128)
+    old = _sample(tube, n_grasps=50, contact_rules=("first_exit",), min_contact_dist=0.01)
+    assert old.num_rows <= 2
+    g = _sample(tube, n_grasps=100)
+    rules = _rules(g)
+    assert set(rules) == {"first_exit", "outermost"}
+    c1, c2 = column_vec3(g, "c1"), column_vec3(g, "c2")
+    r1, r2 = (np.linalg.norm(c[:, :2], axis=1) for c in (c1, c2))
+    side = np.abs(column_vec3(g, "axis")[:, 2]) < 0.9  # not through the annulus' top/bottom
+    whole = (rules == "outermost") & side
+    assert whole.sum() >= 10
+    # across the tube: both contacts on the outer wall (faceting tolerance), a long chord
+    assert np.allclose(r1[whole], r_out, atol=2e-4) and np.allclose(r2[whole], r_out, atol=2e-4)
+    assert np.median(np.linalg.norm((c2 - c1)[whole, :2], axis=1)) > 0.04
+    pinch = (rules == "first_exit") & side
+    assert pinch.sum() >= 10
+    # a pinch of the wall: one contact on each of its sides
+    lo, hi = np.minimum(r1, r2)[pinch], np.maximum(r1, r2)[pinch]
+    assert np.allclose(lo, r_in, atol=3e-4) and np.allclose(hi, r_out, atol=3e-4)
+    # every stored pair is what the open jaws make at the stored centre (the A3 closing)
+    from graspforge.stages.common.geometry import intersector
+    from graspforge.stages.mesh.robustness import close_jaws
+    ct = close_jaws(intersector(tube), column_vec3(g, "center"), column_vec3(g, "axis"), 0.08)
+    assert (ct.ok1 & ct.ok2).all()
+    assert np.abs(ct.c1 - c1).max() < 1e-6 and np.abs(ct.c2 - c2).max() < 1e-6
+    with pytest.raises(ValueError, match="contact_rules"):
+        GraspParams(contact_rules=("nearest",))
+    assert GraspParams(contact_rules=["outermost", "first_exit"]).contact_rules == ("first_exit", "outermost")
+
+
+def _boxes_touch(mesh, g, spec, n_points=40000) -> np.ndarray:
+    """Independent of fcl: whether any of the 3 gripper boxes (open, at each grasp's stored
+    approach) contains one of ``n_points`` points sampled on the surface. (G,) bool."""
+    pts, _ = trimesh.sample.sample_surface_even(mesh, n_points, seed=0)
+    rot, ctr, size = gripper_boxes(column_vec3(g, "center"), column_vec3(g, "axis"),
+                                   column_vec3(g, "approach"), spec)
+    local = np.einsum("gbji,gbpj->gbpi", rot, pts[None, None] - ctr[:, :, None])  # (G, 3, P, 3)
+    inside = (np.abs(local) <= 0.5 * size[None, :, None, :]).all(axis=-1)
+    return inside.any(axis=(1, 2))
+
+
+def test_cup_wall_pinches_pass_only_where_the_fingers_fit():
+    """A cup (a tube with a bottom, 6 cm wide, 3 mm walls). With the Franka's fingers
+    (1 × 2 cm) a wall pinch is possible from above: the inner finger fits in the cup. With
+    fingers 5 cm wide it is not: every kept grasp then encloses the whole cup. Checked by an
+    independent point-in-box test against the surface, not by fcl."""
+    cup = _cup()
+    g = _sample(cup, n_grasps=150)
+    width = g.column("width").to_numpy()
+    pinch = width < 0.01
+    assert pinch.sum() >= 10 and (~pinch).sum() >= 10
+    assert not _boxes_touch(cup, g, FRANKA_PANDA).any()
+    wide_fingers = dataclasses.replace(FRANKA_PANDA, finger_width_m=0.05)
+    g2 = _sample(cup, n_grasps=150, gripper=wide_fingers)
+    assert g2.num_rows >= 50
+    assert (g2.column("width").to_numpy() > 0.05).all()  # nothing but whole-cup grasps
+    assert not _boxes_touch(cup, g2, wide_fingers).any()
+
+
+def test_stored_contact_normals_follow_the_surface_on_a_noisy_scan():
+    """A 3 cm sphere with 0.3 mm vertex noise (scan-like): the stored normals of the default
+    (smoothed over 3 mm) are closer to the true radial normal than the hit faces' normals."""
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=0.03)
+    rng = np.random.default_rng(1)
+    noisy = trimesh.Trimesh(sphere.vertices + rng.normal(0, 3e-4, sphere.vertices.shape), sphere.faces)
+    err = {}
+    for mode in ("face", "smoothed"):
+        g = _sample(noisy, n_grasps=100, normals=NormalParams(mode=mode))
+        c, n = column_vec3(g, "c1"), column_vec3(g, "n1")
+        radial = c / np.linalg.norm(c, axis=1, keepdims=True)
+        err[mode] = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", n, radial), -1, 1))).mean()
+    assert GraspParams().normals.mode == "smoothed"
+    assert err["smoothed"] < 0.5 * err["face"], err

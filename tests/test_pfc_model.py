@@ -194,3 +194,83 @@ def test_median_baseline():
     assert median_baseline(np.array([0.2, 0.4, np.nan, 0.6, 0.8])) == pytest.approx(0.5)
     with pytest.raises(BadInput):
         median_baseline([np.nan])
+
+
+# -- the stage's summary features (pfc_forest.summary_features) ----------------------------------
+
+
+def _with_discs(t, d1, d2):
+    """``t`` with its disc columns replaced (float32 (rows, D) each)."""
+    for name, d in (("d1", d1), ("d2", d2)):
+        arr = pa.FixedSizeListArray.from_arrays(pa.array(d.reshape(-1), pa.float32()), d.shape[1])
+        t = t.set_column(t.schema.get_field_index(name), name, arr)
+    return t
+
+
+def test_summary_features_recover_planes_spheres_and_steps(box_pairs):
+    from graspforge.stages.models.pfc_forest import (NEAR_RADIUS_PX, STEP_M, _disc_geometry,
+                                                     summary_features)
+
+    t = box_pairs.slice(0, 4)
+    x, y, pitch = _disc_geometry(disc_size(), 0.05)
+    assert pitch == pytest.approx(0.05 / 14) and x.shape == (disc_size(),)
+    r = np.hypot(x, y)
+    s = DISC_SENTINEL_M
+    d1 = np.empty((4, disc_size()), np.float32)
+    d2 = np.empty_like(d1)
+    d1[0] = 0.3 * x - 0.4 * y                                  # a plane: tilt atan(0.5)
+    d2[0] = 0.0
+    d1[1] = 25.0 * r ** 2                                      # z = r²/(2R), R = 2 cm
+    d2[1] = np.where(r <= 0.015, 0.0, s)                       # flat, misses outside 1.5 cm
+    d1[2] = np.where(r <= NEAR_RADIUS_PX * pitch + 1e-9, np.where(x < -1e-9, -0.004, 0.0), 0.0)
+    d2[2] = s                                                  # all miss
+    d1[3] = np.where(x > 0.001, 0.002, 0.0)                    # small step (below STEP_M)
+    d2[3] = 0.0
+    S, names = summary_features(_with_discs(t, d1, d2))
+    f = {n: S[:, i] for i, n in enumerate(names)}
+    assert S.shape == (4, 24) and S.dtype == np.float32 and len(set(names)) == 24
+    assert f["tilt1_near"][0] == pytest.approx(np.arctan(0.5), abs=1e-5)
+    assert f["tilt1_disc"][0] == pytest.approx(np.arctan(0.5), abs=1e-5)
+    assert f["rough1_disc"][0] < 1e-6 and abs(f["curv1_disc"][0]) < 1e-3
+    assert f["tilt2_disc"][0] < 1e-6 and f["tilt_max_disc"][0] == f["tilt1_disc"][0]
+    assert f["curv1_disc"][1] == pytest.approx(50.0, rel=1e-3)  # 1/R
+    assert f["tilt1_disc"][1] < 1e-5 and f["rough1_disc"][1] < 1e-6
+    assert f["hit2_disc"][1] == pytest.approx(np.mean(r <= 0.015)) and f["hit2_near"][1] == 1.0
+    # a ledge 4 mm in front of the contact plane within the near radius
+    assert f["front1"][2] == pytest.approx(-0.004) and f["step1"][2] > 0.3 and f["front1"][0] <= 0
+    assert f["front1"][1] == pytest.approx(0.0, abs=1e-9)      # nothing in front of a convex cap
+    # no hits: fits are NaN (filled with training medians by the stage), front = the sentinel
+    assert np.isnan(f["tilt2_disc"][2]) and np.isnan(f["rough2_near"][2]) and f["hit2_disc"][2] == 0
+    assert f["front2"][2] == pytest.approx(s) and f["step2"][2] == 0
+    assert f["step1"][3] == 0 and STEP_M > 0.002
+    # the per-contact angles: their max is the stored antipodality
+    S0, _ = summary_features(box_pairs)
+    a = box_pairs.column("antipodality").to_numpy()
+    col = {n: i for i, n in enumerate(names)}
+    assert np.allclose(np.maximum(S0[:, col["angle1"]], S0[:, col["angle2"]]), a, atol=1e-5)
+
+
+def test_forest_feature_sets_and_stage(box_pairs):
+    from graspforge.stages.models.pfc_forest import (PfcForestParams, forest_features, pfc_forest,
+                                                     summary_features)
+
+    X, names = pfc_features(box_pairs)
+    for fs, k in (("a4", 373), ("a4+summary", 397), ("summary", 27)):
+        F, fn = forest_features(box_pairs, fs)
+        assert F.shape == (box_pairs.num_rows, k) and len(fn) == k and len(set(fn)) == k
+    F, fn = forest_features(box_pairs, "a4+summary")
+    assert np.array_equal(F[:, :373], X) and fn[:373] == names
+    assert np.array_equal(F[:, 373:], summary_features(box_pairs)[0], equal_nan=True)
+    with pytest.raises(ValueError, match="features"):
+        forest_features(box_pairs, "pixels")
+    with pytest.raises(ValueError, match="features"):
+        PfcForestParams(features="pixels")
+    # two fake objects, a tiny forest: every row predicted once per model, finite
+    ids = ["a" if i % 2 else "b" for i in range(box_pairs.num_rows)]
+    t = box_pairs.set_column(box_pairs.schema.get_field_index("object_id"), "object_id",
+                             pa.array(ids, pa.string()))
+    for fs, k in (("a4+summary", 397), ("summary", 27)):
+        res = pfc_forest(t, params=PfcForestParams(n_folds=2, features=fs, model=SMALL), seed=0)
+        assert res.info["n_features"] == k and res.info["features"] == fs
+        p = res.predictions.column("prediction").to_numpy()
+        assert res.predictions.num_rows == 3 * t.num_rows and np.isfinite(p).all()

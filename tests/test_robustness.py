@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from graspforge.schemas import ROBUSTNESS
 from graspforge.stages.common.geometry import center_of_mass, intersector
+from graspforge.stages.common.normals import NormalParams
 from graspforge.stages.mesh.grasps import GraspParams, sample_grasps
 from graspforge.stages.mesh.objects import prepare_object
 from graspforge.stages.common.tables import column_vec3
@@ -115,8 +116,9 @@ def test_label_independent_of_other_grasps(mustard):
     assert _label(mesh, g.slice(0, 3), "dexnet2016").equals(all3)  # determinism
 
 
-def _ref_close(isect, mesh, o, d, w):
-    """First surface hit along one ray, from all hits (independent of the batched path)."""
+def _ref_close(isect, mesh, o, d, w, field=None):
+    """First surface hit along one ray, from all hits (independent of the batched path); its
+    normal is the face's, or ``field``'s smoothed one at the hit (the side test stays the face's)."""
     tris, _ = isect.intersects_id(o[None], d[None], multiple_hits=True)
     best = None
     for tri in tris:
@@ -126,10 +128,11 @@ def _ref_close(isect, mesh, o, d, w):
             continue
         t = float(n @ (mesh.vertices[mesh.faces[tri, 0]] - o)) / denom
         if t >= -1e-9 and (best is None or t < best[0]):
-            best = (t, n)
+            best = (t, n, tri)
     if best is None or best[0] > w or float(best[1] @ d) >= 0:
         return None
-    return o + best[0] * d, best[1]
+    p = o + best[0] * d
+    return p, (best[1] if field is None else field.at(p[None], np.array([best[2]]))[0])
 
 
 def _ref_fc(a, b, mu):
@@ -144,12 +147,16 @@ def _ref_fc(a, b, mu):
     return ang1 <= lim and ang2 <= lim
 
 
-def test_vectorised_equals_per_sample_reference(mustard):
+@pytest.mark.parametrize("mode", ["face", "smoothed"])
+def test_vectorised_equals_per_sample_reference(mustard, mode):
     mesh, g = mustard
     g5 = g.slice(0, 5)
     prof = replace(PROFILES["dexnet2016"], n_samples=20)
     seed = 9
-    out = _label(mesh, g5, prof, seed=seed)
+    normals = NormalParams(mode=mode)
+    field = normals.field(mesh)
+    out = label_robustness(mesh, g5, params=RobustnessParams(profile=prof, normals=normals),
+                           rng=np.random.default_rng(seed))
     base = int(np.random.default_rng(seed).integers(0, 2**63))
     pert = draw_perturbations(grasp_keys(g5.column("grasp_id").to_numpy(), base), prof)
     com, _ = center_of_mass(mesh)
@@ -165,8 +172,8 @@ def test_vectorised_equals_per_sample_reference(mustard):
             v = rg.apply(axes[i])
             c = ro_inv.apply(c - com - pert.object_trans[i, k]) + com
             v = ro_inv.apply(v)
-            a = _ref_close(isect, mesh, c - 0.04 * v, v, 0.08)
-            b = _ref_close(isect, mesh, c + 0.04 * v, -v, 0.08)
+            a = _ref_close(isect, mesh, c - 0.04 * v, v, 0.08, field)
+            b = _ref_close(isect, mesh, c + 0.04 * v, -v, 0.08, field)
             s += int(a is not None and b is not None and _ref_fc(a, b, pert.mu[i, k]))
         expected.append(s)
     assert out.column("n_success").to_pylist() == expected
@@ -195,7 +202,7 @@ def test_label_path_equals_perturb_lines_and_force_closure(mustard):
     from graspforge.stages.mesh.robustness import perturb_lines
     pc, pv = perturb_lines(column_vec3(g, "center"), column_vec3(g, "axis"), pert, com)
     fc = force_closure(intersector(mesh), pc.reshape(-1, 3), pv.reshape(-1, 3),
-                       pert.mu.reshape(-1), 0.08)
+                       pert.mu.reshape(-1), 0.08, RobustnessParams().normals.field(mesh))
     assert out.column("n_success").to_pylist() == fc.reshape(g.num_rows, -1).sum(1).tolist()
 
 

@@ -1,13 +1,14 @@
 """The ``grasp_coverage`` dataset stage: how many grasps each object got, and why not more.
 
 One row per usable object. The counts come from the ``grasps`` units' notes (what
-:func:`graspforge.stages.mesh.grasps.sample_grasps` counted while sampling), in the order a
-candidate pair is tested: drawn → ray left the body (``no_exit`` otherwise) → at least
-``min_contact_dist`` apart (``too_thin``) → within the gripper's opening (``too_wide``) →
-inside both friction cones (``outside_cone``) = ``antipodal`` → distinct (``unique``) →
-collision-checked (``checked``) → a collision-free approach (kept). So
-``drawn = no_exit + too_thin + too_wide + outside_cone + antipodal`` and
-``kept ≤ checked ≤ unique ≤ antipodal``.
+:func:`graspforge.stages.mesh.grasps.sample_grasps` counted while sampling), per candidate
+pair (one per draw and contact rule), in the order a pair is tested: drawn → its ray found a
+second contact (``no_exit`` otherwise) → within the gripper's opening (``too_wide``) → the
+open jaws close on it (``blocked`` otherwise: a jaw would start inside the body) → at least
+``min_contact_dist`` apart (``too_thin``) → inside both friction cones (``outside_cone``) =
+``antipodal`` → distinct (``unique``) → collision-checked (``checked``) → a collision-free
+approach (kept). So ``drawn = no_exit + too_wide + blocked + too_thin + outside_cone +
+antipodal`` and ``kept ≤ checked ≤ unique ≤ antipodal``.
 
 ``status`` is ``covered`` (at least ``min_grasps``), ``few`` (some), ``none``, ``user only``
 (the entry does not sample; its grasps are user-supplied) or ``not counted`` (its grasps unit
@@ -52,8 +53,10 @@ def coverage_reason(c: dict) -> str:
         return "no candidate was drawn"
     if c.get("antipodal", 0) == 0:
         fails = {"too_wide": "wider than the gripper's opening along every sampled axis",
-                 "too_thin": "only pairs closer than min_contact_dist (thin walls: the first exit "
-                             "of a ray is the wall's other side; try --set grasps.contact_rule=outermost)",
+                 "blocked": "the open jaws cannot close on any pair: a jaw of the open gripper "
+                            "would start inside the body",
+                 "too_thin": "only pairs closer than min_contact_dist (a sheet or wire thinner "
+                             "than grasps.min_contact_dist)",
                  "outside_cone": "no pair inside both friction cones",
                  "no_exit": "no ray through the surface leaves the body (an open or inverted mesh?)"}
         worst = max(fails, key=lambda k: (c.get(k, 0), k))
@@ -63,6 +66,7 @@ def coverage_reason(c: dict) -> str:
                 f"antipodal pairs checked with the gripper, none has a free approach")
     losses = {"every approach collides": c.get("checked", 0) - c["kept"],
               "wider than the opening": c.get("too_wide", 0),
+              "a jaw blocked": c.get("blocked", 0),
               "closer than min_contact_dist": c.get("too_thin", 0),
               "outside the friction cones": c.get("outside_cone", 0),
               "no exit": c.get("no_exit", 0)}
@@ -103,5 +107,5 @@ def run(objects: pa.Table, grasps: pa.Table, grasp_notes: list[dict], *,
 STAGE = Stage("grasp_coverage", run, per="dataset",
               inputs={"objects": Dataset("objects"), "grasps": Dataset("grasps"),
                       "grasp_notes": UnitNotes("grasps")},
-              outputs=("grasp_coverage",), params=CoverageParams, version=1,
+              outputs=("grasp_coverage",), params=CoverageParams, version=2,
               description="grasps per object and, where there are none or few, the reason (METHODS A2)")

@@ -10,17 +10,29 @@ Open choices (documented here, fixed by :class:`GraspParams`):
 - **Axis in the friction cone.** Uniform in solid angle inside the cone of half-angle
   ``α = atan(friction)`` around the inward normal ``−n1``: ``cos θ ~ U[cos α, 1]``,
   ``φ ~ U[0, 2π)`` (not a Dirichlet mix of cone edges).
-- **Second contact** (``contact_rule``). ``"first_exit"`` (METHODS A2, the default): ray from
-  ``c1 + 1e-6·v`` along ``v``; its first hit is ``c2`` and must be an exit (``n2·v > 0``).
-  ``"outermost"``: ``c2`` is the outermost exit within the gripper's opening, found by a ray
-  from ``c1 + max_opening·v`` back along ``−v`` whose first hit must face ``+v`` (else the
-  object reaches past the opening): this is where the far jaw would touch, so thin-walled
-  objects (cups, cans, mugs) are grasped across both walls instead of yielding only
-  wall-thickness pairs that ``min_contact_dist`` rejects. Either way a pair is kept if
-  ``min_contact_dist ≤ |c2 − c1| ≤ max_opening`` and ``v`` lies within both friction cones.
+- **Contacts** (``contact_rules``, METHODS A2 as revised). Each draw ``(c1, v)`` yields up to
+  two pairs, one per rule, and the contacts of both are where the open jaws touch:
+
+  * ``"first_exit"``: ``c2`` = the first exit of the ray from ``c1 + 1e-6·v`` along ``v`` (a
+    pinch of the nearest wall: the rim or wall of a cup, the edge of a plate);
+  * ``"outermost"``: ``c2`` = the outermost exit within the opening, found by a ray from
+    ``c1 + w_max·v`` back along ``−v`` whose first hit must face ``+v`` (else the object
+    reaches past the opening): the whole object between the jaws.
+
+  Around the pair's midpoint the jaws then close from ``w_max/2`` on both sides, as in A3
+  (:func:`~graspforge.stages.mesh.robustness.close_jaws`); their first hits are the stored
+  contacts and the grasp centre is re-centred on them (a shift along ``v``; the closing is
+  repeated there and must make the same contacts). A pair is thus exactly what the
+  unperturbed A3 closing finds, so label and features describe one physical grasp. Where a
+  jaw of the open gripper would start inside the body (a thin wall whose other side lies
+  within ``w_max/2``: the finger cannot get in) there is no pair (``blocked``); whether a
+  finger fits beside a wall otherwise is the collision check's to decide. A pair is kept if
+  ``min_contact_dist ≤ |c2 − c1|`` (2 mm: thin walls are graspable) and ``v`` lies within
+  both contacts' friction cones. On convex shapes both rules give the same pair, and the
+  de-duplication keeps the first-exit one.
 - **De-duplication.** ``d = |x1 − x2| + α_d·(2/π)·arccos|v1·v2|`` (``x`` = grasp centre);
-  greedy in ``sample_index`` order: a candidate is dropped if an earlier *kept* candidate is
-  within ``dedup_threshold``. Done before the collision check, on all antipodal candidates
+  greedy in ``(sample_index, rule)`` order: a candidate is dropped if an earlier *kept*
+  candidate is within ``dedup_threshold``. Done before the collision check, on all antipodal candidates
   drawn so far, so the decision for candidate ``i`` depends only on candidates ``< i``.
 - **Approaches.** ``K = n_approaches`` directions ``φ_k = 2πk/K`` around the axis, starting from
   ``u`` = normalised component, perpendicular to the axis, of the world axis (x, y or z) least
@@ -29,7 +41,9 @@ Open choices (documented here, fixed by :class:`GraspParams`):
   of the K are free. Grasps with no free approach are dropped.
 - **Rounds.** Candidates are drawn in rounds of ``oversample · n_grasps`` until ``n_grasps``
   grasps survive or ``max_rounds`` rounds were drawn; the kept grasps are the ``n_grasps``
-  survivors with the lowest sample indices.
+  survivors first in ``(sample_index, rule)`` order. ``grasp_id`` hashes ``(object_id,
+  "antipodal", sample_index)`` for first-exit pairs (the ids of earlier releases) and
+  ``(object_id, "antipodal/outermost", sample_index)`` for outermost ones.
 """
 from __future__ import annotations
 
@@ -49,12 +63,19 @@ from graspforge.stages.common.randomness import hash_ids, splitmix64, uniform
 from graspforge.stages.common.tables import column_vec3, table, vec3
 from graspforge.stages.common.errors import BadInput
 from graspforge.stages.common.gripper import FRANKA_PANDA, GripperSpec
+from graspforge.stages.common.normals import NormalParams
 from graspforge.stages.mesh.robustness import close_jaws
 
 __all__ = ["GraspParams", "sample_grasps", "grasps_from_user", "antipodal_candidates"]
 
 #: Offset of the second-contact ray origin from c1 along v (avoids the self-hit), m.
 _RAY_EPS_M = 1e-6
+#: The second-contact rules (METHODS A2), in the order their pairs are de-duplicated.
+CONTACT_RULES = ("first_exit", "outermost")
+#: The origin string hashed into each rule's grasp ids (first-exit ids are those of release 1).
+_ID_ORIGIN = {"first_exit": "antipodal", "outermost": "antipodal/outermost"}
+#: Two closings make "the same contacts" within this distance, m.
+_SAME_CONTACT_M = 1e-6
 
 
 @dataclass(frozen=True)
@@ -68,7 +89,8 @@ class GraspParams:
     friction : float
         μ_s of the friction cones used for sampling (half-angle ``atan(friction)``).
     min_contact_dist : float
-        Smallest accepted contact distance ``|c2 − c1|``, m.
+        Smallest accepted contact distance ``|c2 − c1|``, m (METHODS A2: 2 mm, so a pinch of a
+        thin wall counts; the collision check decides whether the fingers fit).
     dedup_alpha : float
         Weight α of the axis-angle term of the grasp distance, m.
     dedup_threshold : float
@@ -78,27 +100,42 @@ class GraspParams:
     oversample : int
         Candidates drawn per round = ``oversample · n_grasps``.
     max_rounds : int
-        Most rounds of candidates.
+        Most rounds of candidates. Only objects short of ``n_grasps`` use more than the first
+        few (candidate ``i`` does not depend on the rounds), so a generous budget costs nothing
+        on the others and finds grasps on objects where they are rare (the rim of a thin plate).
     gripper : GripperSpec or mapping
         A mapping (e.g. a ``yaml.safe_load``-ed gripper file) is validated into a spec.
-    contact_rule : str
-        ``"first_exit"`` (METHODS A2) or ``"outermost"`` (see the module docstring).
+    contact_rules : tuple of str
+        Which second-contact rules make pairs, in de-duplication order: ``"first_exit"``,
+        ``"outermost"`` or both (METHODS A2, the default; see the module docstring).
+    normals : NormalParams
+        The contact normals: the friction cones at c1 (where the axis is drawn) and at both
+        jaw contacts, and the stored ``n1``, ``n2``. Smoothed over ``radius_m`` of surface by
+        default, or the hit face's (``mode="face"``); which side a ray hit is always the face's.
     """
 
     n_grasps: int = 200
     friction: float = 0.5
-    min_contact_dist: float = 0.01
+    min_contact_dist: float = 0.002
     dedup_alpha: float = 0.05
     dedup_threshold: float = 0.0025
     n_approaches: int = 8
     oversample: int = 4
-    max_rounds: int = 4
+    max_rounds: int = 10
     gripper: GripperSpec = field(default=FRANKA_PANDA)
-    contact_rule: str = "first_exit"
+    contact_rules: tuple[str, ...] = CONTACT_RULES
+    normals: NormalParams = field(default_factory=NormalParams)
 
     def __post_init__(self) -> None:
-        if self.contact_rule not in ("first_exit", "outermost"):
-            raise ValueError(f"contact_rule must be 'first_exit' or 'outermost', got {self.contact_rule!r}")
+        rules = ((self.contact_rules,) if isinstance(self.contact_rules, str)
+                 else tuple(self.contact_rules))
+        if not rules or len(set(rules)) != len(rules) or not set(rules) <= set(CONTACT_RULES):
+            raise ValueError(f"contact_rules must be one or both of {list(CONTACT_RULES)} "
+                             f"(no repeats), got {self.contact_rules!r}")
+        # stored in the canonical order: the de-duplication keeps the first rule's pair
+        object.__setattr__(self, "contact_rules", tuple(r for r in CONTACT_RULES if r in rules))
+        if not self.min_contact_dist > 0:
+            raise ValueError(f"min_contact_dist must be > 0, got {self.min_contact_dist!r}")
         # A gripper given as a parsed YAML mapping (run config) becomes a validated spec.
         if isinstance(self.gripper, Mapping):
             object.__setattr__(self, "gripper", GripperSpec.from_mapping(self.gripper))
@@ -121,15 +158,22 @@ class _Candidates:
     n1: np.ndarray
     n2: np.ndarray
     axis: np.ndarray
+    rule: np.ndarray    # int8 (C,): position in CONTACT_RULES
+
+    _FIELDS = ("index", "c1", "c2", "n1", "n2", "axis", "rule")
 
     def take(self, sel) -> "_Candidates":
-        return _Candidates(*(getattr(self, k)[sel] for k in
-                             ("index", "c1", "c2", "n1", "n2", "axis")))
+        return _Candidates(*(getattr(self, k)[sel] for k in self._FIELDS))
 
     @staticmethod
     def concat(parts: list["_Candidates"]) -> "_Candidates":
-        return _Candidates(*(np.concatenate([getattr(p, k) for p in parts]) for k in
-                             ("index", "c1", "c2", "n1", "n2", "axis")))
+        return _Candidates(*(np.concatenate([getattr(p, k) for p in parts])
+                             for k in _Candidates._FIELDS))
+
+    @staticmethod
+    def empty() -> "_Candidates":
+        return _Candidates(np.zeros(0, np.int64), *(np.zeros((0, 3)) for _ in range(5)),
+                           np.zeros(0, np.int8))
 
     @property
     def center(self) -> np.ndarray:
@@ -150,14 +194,15 @@ def antipodal_candidates(mesh: trimesh.Trimesh, isect, index: np.ndarray, base: 
         Stream base (``rng.integers(0, 2**63)`` of the call).
     params : GraspParams
     stats : dict, optional
-        Counts added to (see :data:`COVERAGE_COUNTS`): candidates drawn, and why those that
-        failed did (no exit, thinner than ``min_contact_dist``, wider than the opening,
-        outside a friction cone), in that order of tests.
+        Counts added to (see :data:`COVERAGE_COUNTS`), per candidate pair (one per draw and
+        rule): drawn, and why those that failed did, in the order of the tests (no exit,
+        wider than the opening, a jaw blocked, thinner than ``min_contact_dist``, outside a
+        friction cone).
 
     Returns
     -------
     _Candidates
-        The candidates that passed, in ``index`` order.
+        The pairs that passed, in ``(index, rule)`` order.
     """
     index = np.asarray(index, dtype=np.int64)
     keys = splitmix64(np.uint64(base) ^ index.astype(np.uint64))
@@ -169,7 +214,8 @@ def antipodal_candidates(mesh: trimesh.Trimesh, isect, index: np.ndarray, base: 
     r1 = np.sqrt(u[:, 1:2])
     r2 = u[:, 2:3]
     c1 = (1.0 - r1) * tri[:, 0] + r1 * (1.0 - r2) * tri[:, 1] + r1 * r2 * tri[:, 2]
-    n1 = mesh.face_normals[face]
+    normals = params.normals.field(mesh)
+    n1 = mesh.face_normals[face] if normals is None else normals.at(c1, face)
 
     half = np.arctan(params.friction)
     cos_t = 1.0 - u[:, 3] * (1.0 - np.cos(half))
@@ -181,34 +227,98 @@ def antipodal_candidates(mesh: trimesh.Trimesh, isect, index: np.ndarray, base: 
          + sin_t[:, None] * (np.cos(phi)[:, None] * b1 + np.sin(phi)[:, None] * b2))
     v = unit(v)
 
-    if params.contact_rule == "first_exit":
-        origin = c1 + _RAY_EPS_M * v
-        tri2, t, n2 = cast_first(isect, origin, v)
-        c2 = origin + t[:, None] * v
-    else:  # outermost: where the far jaw, closing from the full opening, first touches
-        w_max = params.gripper.max_opening_m
-        origin = c1 + w_max * v
-        tri2, t, n2 = cast_first(isect, origin, -v)
-        c2 = origin - t[:, None] * v
-    width = np.linalg.norm(c2 - c1, axis=1)
+    w_max = params.gripper.max_opening_m
     cos_half = np.cos(half)
-    with np.errstate(invalid="ignore"):
-        exit_ = np.einsum("ij,ij->i", n2, v) > 0
-        ok = (
-            (tri2 >= 0) & exit_
-            & (width >= params.min_contact_dist) & (width <= params.gripper.max_opening_m)
-            & (np.einsum("ij,ij->i", v, inward) >= cos_half)
-            & (np.einsum("ij,ij->i", v, n2) >= cos_half)
-        )
-    if stats is not None:
-        hit = (tri2 >= 0) & exit_
-        thick = hit & (width >= params.min_contact_dist)
-        fits = thick & (width <= params.gripper.max_opening_m)
-        for k, n in (("drawn", len(index)), ("no_exit", int((~hit).sum())),
-                     ("too_thin", int((hit & ~thick).sum())), ("too_wide", int((thick & ~fits).sum())),
-                     ("outside_cone", int((fits & ~ok).sum())), ("antipodal", int(ok.sum()))):
-            stats[k] = stats.get(k, 0) + n
-    return _Candidates(index[ok], c1[ok], c2[ok], n1[ok], n2[ok], v[ok])
+    parts = []
+    for rule in params.contact_rules:
+        if rule == "first_exit":  # the nearest wall's other side
+            origin = c1 + _RAY_EPS_M * v
+            tri2, t, n2 = cast_first(isect, origin, v)
+            c2 = origin + t[:, None] * v
+        else:  # outermost: where the far jaw, closing from the full opening, first touches
+            origin = c1 + w_max * v
+            tri2, t, n2 = cast_first(isect, origin, -v)
+            c2 = origin - t[:, None] * v
+        with np.errstate(invalid="ignore"):
+            hit = tri2 >= 0
+            # first exit: the hit must leave the body; outermost: a hit facing -v means the
+            # far jaw's start is inside the body, i.e. the object reaches past the opening
+            exit_ = hit & (np.einsum("ij,ij->i", n2, v) > 0)
+            fits = exit_ & (np.linalg.norm(c2 - c1, axis=1) <= w_max)
+        pair = _jaw_pair(isect, 0.5 * (c1 + c2), v, w_max, fits, normals)
+        width = np.linalg.norm(pair.c2 - pair.c1, axis=1)
+        with np.errstate(invalid="ignore"):
+            thick = pair.ok & (width >= params.min_contact_dist)
+            ok = (thick & (-np.einsum("ij,ij->i", v, pair.n1) >= cos_half)
+                  & (np.einsum("ij,ij->i", v, pair.n2) >= cos_half))
+        if stats is not None:
+            no_exit = ~exit_ if rule == "first_exit" else ~hit
+            for k, n in (("drawn", len(index)), ("no_exit", int(no_exit.sum())),
+                         ("too_wide", int((~no_exit & ~fits).sum())),
+                         ("blocked", int((fits & ~pair.ok).sum())),
+                         ("too_thin", int((pair.ok & ~thick).sum())),
+                         ("outside_cone", int((thick & ~ok).sum())), ("antipodal", int(ok.sum()))):
+                stats[k] = stats.get(k, 0) + n
+        parts.append(_Candidates(index[ok], pair.c1[ok], pair.c2[ok], pair.n1[ok], pair.n2[ok],
+                                 v[ok], np.full(int(ok.sum()), CONTACT_RULES.index(rule), np.int8)))
+    out = _Candidates.concat(parts)
+    return out.take(np.lexsort((out.rule, out.index)))
+
+
+@dataclass
+class _Pair:
+    """Contacts of the open jaws closing on lines (row-aligned; NaN where ``~ok``)."""
+
+    c1: np.ndarray
+    c2: np.ndarray
+    n1: np.ndarray
+    n2: np.ndarray
+    ok: np.ndarray
+
+
+def _jaw_pair(isect, centers: np.ndarray, axes: np.ndarray, opening: float,
+              where: np.ndarray, normals=None) -> _Pair:
+    """Where the open jaws touch, closing along each line from ``opening/2`` on both sides.
+
+    The jaws close about ``centers`` (A3's unperturbed closing); the contacts' midpoint is
+    then closed on again, and a pair is ``ok`` only if both closings make both contacts at
+    the same points (within :data:`_SAME_CONTACT_M`), so the stored centre reproduces them.
+
+    Parameters
+    ----------
+    isect : RayMeshIntersector
+    centers : float64 (C, 3)
+        Points on each line, m.
+    axes : float64 (C, 3)
+        Unit closing axes ``v``.
+    opening : float
+        ``w_max``, m.
+    where : bool (C,)
+        Lines to close on (the others get ``ok = False``).
+    normals : NormalField, optional
+        Smoothed contact normals (default: the hit faces').
+
+    Returns
+    -------
+    _Pair
+    """
+    n = len(centers)
+    c1 = np.full((n, 3), np.nan)
+    c2, n1, n2 = c1.copy(), c1.copy(), c1.copy()
+    ok = np.zeros(n, dtype=bool)
+    sel = np.flatnonzero(where)
+    if len(sel):
+        first = close_jaws(isect, centers[sel], axes[sel], opening, normals)
+        both = first.ok1 & first.ok2
+        mid = 0.5 * (first.c1 + first.c2)
+        again = close_jaws(isect, np.where(both[:, None], mid, centers[sel]), axes[sel], opening)
+        with np.errstate(invalid="ignore"):
+            same = (both & again.ok1 & again.ok2
+                    & (np.linalg.norm(again.c1 - first.c1, axis=1) <= _SAME_CONTACT_M)
+                    & (np.linalg.norm(again.c2 - first.c2, axis=1) <= _SAME_CONTACT_M))
+        c1[sel], c2[sel], n1[sel], n2[sel] = first.c1, first.c2, first.n1, first.n2
+        ok[sel] = same
+    return _Pair(c1, c2, n1, n2, ok)
 
 
 def _dedup(c: _Candidates, alpha: float, threshold: float) -> np.ndarray:
@@ -277,13 +387,21 @@ def _search_approaches(collider: Collider, centers: np.ndarray, axes: np.ndarray
 
 
 def _grasp_table(object_id: str, origin: str, sample_index: np.ndarray, center, axis, approach,
-                 width, c1, c2, n1, n2, friction: float, approach_index, n_free) -> pa.Table:
+                 width, c1, c2, n1, n2, friction: float, approach_index, n_free,
+                 ids: np.ndarray | None = None, rules=None) -> pa.Table:
+    """GRASPS rows; ``ids`` default to ``hash_ids(object_id, origin, sample_index)``, ``rules``
+    (the contact rule per row) to ``"jaws"`` (user grasps: the jaws' closing contacts)."""
     g = len(sample_index)
+    if ids is None:
+        ids = hash_ids(object_id, origin, sample_index)
+    if rules is None:
+        rules = ["jaws"] * g
     return table({
-        "grasp_id": pa.array(hash_ids(object_id, origin, sample_index), type=pa.int64()),
+        "grasp_id": pa.array(ids, type=pa.int64()),
         "object_id": pa.array([object_id] * g, type=pa.string()),
         "origin": pa.array([origin] * g, type=pa.string()),
         "sample_index": pa.array(np.asarray(sample_index, dtype=np.int64)),
+        "contact_rule": pa.array(list(rules), type=pa.string()),
         "center": vec3(center),
         "axis": vec3(axis),
         "approach": vec3(approach),
@@ -300,8 +418,8 @@ def _grasp_table(object_id: str, origin: str, sample_index: np.ndarray, center, 
 
 
 #: what :func:`sample_grasps` counts per object (``stats``), in the order a candidate is tested
-COVERAGE_COUNTS = ("drawn", "no_exit", "too_thin", "too_wide", "outside_cone", "antipodal",
-                   "unique", "checked", "kept")
+COVERAGE_COUNTS = ("drawn", "no_exit", "too_wide", "blocked", "too_thin", "outside_cone",
+                   "antipodal", "unique", "checked", "kept")
 
 
 def sample_grasps(mesh: trimesh.Trimesh, *, object_id: str,
@@ -373,19 +491,25 @@ def sample_grasps(mesh: trimesh.Trimesh, *, object_id: str,
         n_free = np.concatenate([p[2] for p in kept_parts])
         approach = np.concatenate([p[3] for p in kept_parts])
     else:
-        kc = _Candidates(np.zeros(0, np.int64), *(np.zeros((0, 3)) for _ in range(5)))
+        kc = _Candidates.empty()
         first = n_free = np.zeros(0, np.int32)
         approach = np.zeros((0, 3))
-    sel = slice(0, params.n_grasps)  # already in sample_index order
+    sel = slice(0, params.n_grasps)  # already in (sample_index, rule) order
     kc = kc.take(sel)
     if stats is not None:
-        stats.update({k: int(counts.get(k, 0)) for k in COVERAGE_COUNTS[:6]})
+        stats.update({k: int(counts.get(k, 0))
+                      for k in COVERAGE_COUNTS[:COVERAGE_COUNTS.index("antipodal") + 1]})
         stats.update(unique=0 if uniq is None else len(uniq.index), checked=int(checked),
                      kept=int(len(kc.index)))
     first, n_free, approach = first[sel], n_free[sel], approach[sel]
+    rules = np.asarray(CONTACT_RULES, dtype=object)[kc.rule]
+    ids = np.zeros(len(kc.index), dtype=np.int64)
+    for k, rule in enumerate(CONTACT_RULES):
+        mine = kc.rule == k
+        ids[mine] = hash_ids(object_id, _ID_ORIGIN[rule], kc.index[mine])
     return _grasp_table(object_id, "antipodal", kc.index, kc.center, kc.axis, approach,
                         np.linalg.norm(kc.c2 - kc.c1, axis=1), kc.c1, kc.c2, kc.n1, kc.n2,
-                        params.friction, first, n_free)
+                        params.friction, first, n_free, ids=ids, rules=rules)
 
 
 def grasps_from_user(mesh: trimesh.Trimesh, table_: pa.Table, *, object_id: str, origin: str,
@@ -446,7 +570,7 @@ def grasps_from_user(mesh: trimesh.Trimesh, table_: pa.Table, *, object_id: str,
     axis = axis_in / norm[:, None]
 
     isect = intersector(mesh)
-    ct = close_jaws(isect, center, axis, params.gripper.max_opening_m)
+    ct = close_jaws(isect, center, axis, params.gripper.max_opening_m, params.normals.field(mesh))
     both = ct.ok1 & ct.ok2
     center_out = np.where(both[:, None], 0.5 * (ct.c1 + ct.c2), center)
     width = np.where(both, np.linalg.norm(ct.c2 - ct.c1, axis=1), width_in)
@@ -499,7 +623,7 @@ def _declare():
     return Stage("grasps", run, per="object",
                  inputs={"entry": Entry(), "mesh": Loaded("objects"), "user_grasps": UserGrasps(),
                          "rng": Rng()},
-                 outputs=("grasps",), params=GraspParams, version=1,
+                 outputs=("grasps",), params=GraspParams, version=2,
                  empty_note=Note("objects_without_grasps",
                                  "{n} object(s) without a grasp: {entries} (each one's reason: "
                                  "SELECT object_id, reason FROM grasp_coverage WHERE status = 'none')"),

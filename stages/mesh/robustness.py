@@ -41,6 +41,7 @@ from graspforge.schemas import ROBUSTNESS
 
 from graspforge.stages.common.geometry import (axis_angle_planar, center_of_mass, first_hit_faces, hit_distance,
                         hit_tables, intersector, rodrigues, rotate_planar)
+from graspforge.stages.common.normals import NormalParams
 from graspforge.stages.common.randomness import normal_planar, splitmix64
 from graspforge.stages.common.tables import column_vec3, table
 
@@ -122,10 +123,14 @@ class RobustnessParams:
         A key of :data:`PROFILES`, or an explicit profile (e.g. a zero-noise one in tests).
     max_opening_m : float
         Jaw opening the closing starts from, m (default: the catalog gripper's max opening).
+    normals : NormalParams
+        The contact normal of the friction-cone test: smoothed over ``radius_m`` of surface
+        (default) or the hit face's (``mode="face"``).
     """
 
     profile: str | RobustnessProfile = "dexnet2016"
     max_opening_m: float = 0.08
+    normals: NormalParams = field(default_factory=NormalParams)
 
     @classmethod
     def gripper_defaults(cls, gripper) -> dict:
@@ -166,7 +171,7 @@ class Contacts:
     ok2: np.ndarray
 
 
-def _jaw_hits(isect, c, v, opening: float):
+def _jaw_hits(isect, c, v, opening: float, normals=None):
     """Both jaws' first hits along lines given in planar layout (one embree query).
 
     ``c``, ``v``: 3 arrays each (any common shape S). Jaw 1 starts at ``c − h·v`` and moves
@@ -181,7 +186,13 @@ def _jaw_hits(isect, c, v, opening: float):
     ok : bool (2, *S)
         The jaw made contact: a first hit with ``−tol ≤ t ≤ opening`` facing the jaw.
     nrm : tuple of 3 float64 (2, *S)
-        The hit faces' normals (garbage where no contact).
+        The contact normals (garbage where no contact): the hit faces' normals, or with
+        ``normals`` (a :class:`~graspforge.stages.common.normals.NormalField`) the smoothed
+        normals at the hit points.
+    cone : float64 (2, *S)
+        ``n·d`` with those normals: what the friction-cone test uses (``den`` itself without
+        ``normals``). Which side was hit (``ok``) is always the face's: a smoothed normal follows
+        the surface, not a face folded over by scan noise.
     """
     h = 0.5 * opening
     shape = (2,) + np.broadcast_shapes(*(np.shape(x) for x in (*c, *v)))
@@ -203,7 +214,15 @@ def _jaw_hits(isect, c, v, opening: float):
         ok &= den < 0  # NaN compares False
         ok &= t >= -_T_TOL
         ok &= t <= opening
-    return t, den, ok, nrm
+    if normals is None:
+        return t, den, ok, nrm, den
+    with np.errstate(invalid="ignore"):
+        pts = tuple(oi + t * di for oi, di in zip(o, d))
+    nrm = normals.at_planar(pts, np.where(ok, tri, -1))
+    cone = nrm[0] * d[0]
+    cone += nrm[1] * d[1]
+    cone += nrm[2] * d[2]
+    return t, den, ok, nrm, cone
 
 
 def _fc_planar(t, den, ok, v, mu, opening: float) -> np.ndarray:
@@ -239,7 +258,8 @@ def _planar(x: np.ndarray):
     return tuple(np.ascontiguousarray(x[:, i]) for i in range(3))
 
 
-def close_jaws(isect, centers: np.ndarray, axes: np.ndarray, opening: float) -> Contacts:
+def close_jaws(isect, centers: np.ndarray, axes: np.ndarray, opening: float,
+               normals=None) -> Contacts:
     """Close two jaws along lines and find their contacts (one batched ray query).
 
     Parameters
@@ -252,6 +272,8 @@ def close_jaws(isect, centers: np.ndarray, axes: np.ndarray, opening: float) -> 
         Unit line directions.
     opening : float
         Initial jaw distance, m: jaws start at ``centers ∓ opening/2 · axes``.
+    normals : NormalField, optional
+        Smoothed contact normals (default: the hit faces' normals).
 
     Returns
     -------
@@ -261,7 +283,7 @@ def close_jaws(isect, centers: np.ndarray, axes: np.ndarray, opening: float) -> 
     """
     c = _planar(centers)
     v = _planar(axes)
-    t, _, ok, nrm = _jaw_hits(isect, c, v, opening)
+    t, _, ok, nrm, _ = _jaw_hits(isect, c, v, opening, normals)
     h = 0.5 * opening
     pts = np.empty((2, len(c[0]), 3))
     nn = np.empty((2, len(c[0]), 3))
@@ -275,7 +297,7 @@ def close_jaws(isect, centers: np.ndarray, axes: np.ndarray, opening: float) -> 
 
 
 def force_closure(isect, centers: np.ndarray, axes: np.ndarray, mu: np.ndarray,
-                  max_opening: float) -> np.ndarray:
+                  max_opening: float, normals=None) -> np.ndarray:
     """Close jaws along M lines and test two-contact force closure (METHODS A3).
 
     Parameters
@@ -289,6 +311,8 @@ def force_closure(isect, centers: np.ndarray, axes: np.ndarray, mu: np.ndarray,
         Friction coefficients (≥ 0).
     max_opening : float
         Initial jaw distance, m.
+    normals : NormalField, optional
+        Smoothed contact normals for the cone test (default: the hit faces' normals).
 
     Returns
     -------
@@ -298,9 +322,9 @@ def force_closure(isect, centers: np.ndarray, axes: np.ndarray, mu: np.ndarray,
     """
     c = _planar(centers)
     v = _planar(axes)
-    t, den, ok, _ = _jaw_hits(isect, c, v, max_opening)
+    t, _, ok, _, cone = _jaw_hits(isect, c, v, max_opening, normals)
     mu = np.broadcast_to(np.asarray(mu, dtype=np.float64), c[0].shape)
-    return _fc_planar(t, den, ok, v, mu, max_opening)
+    return _fc_planar(t, cone, ok, v, mu, max_opening)
 
 
 def grasp_keys(grasp_ids: np.ndarray, base: int) -> np.ndarray:
@@ -383,7 +407,7 @@ def perturb_lines(centers: np.ndarray, axes: np.ndarray, pert: Perturbations,
 
 def _count_successes(isect, centers: np.ndarray, axes: np.ndarray, keys: np.ndarray,
                      prof: RobustnessProfile, com: np.ndarray, opening: float,
-                     block_samples: int = _BLOCK_SAMPLES) -> np.ndarray:
+                     block_samples: int = _BLOCK_SAMPLES, normals=None) -> np.ndarray:
     """S per grasp: the vectorised A3 Monte Carlo, in blocks of whole grasps, planar layout.
 
     Per sample (draws ``z`` of :func:`draw_perturbations`): ``v' = R_g v`` with
@@ -421,8 +445,8 @@ def _count_successes(isect, centers: np.ndarray, axes: np.ndarray, keys: np.ndar
         mu = z[12] * prof.friction_std
         mu += prof.friction_mean
         np.maximum(mu, 0.0, out=mu)
-        t, den, ok, _ = _jaw_hits(isect, c2, v2, opening)
-        fc = _fc_planar(t, den, ok, v2, mu, opening)
+        t, _, ok, _, cone = _jaw_hits(isect, c2, v2, opening, normals)
+        fc = _fc_planar(t, cone, ok, v2, mu, opening)
         out[sl] = np.count_nonzero(fc, axis=1)
     return out
 
@@ -460,7 +484,8 @@ def label_robustness(mesh: trimesh.Trimesh, grasps: pa.Table, *,
         axes = column_vec3(grasps, "axis")
         com, _ = center_of_mass(mesh)
         s = _count_successes(intersector(mesh), centers, axes, grasp_keys(ids, base), prof,
-                             np.asarray(com, dtype=np.float64), params.max_opening_m)
+                             np.asarray(com, dtype=np.float64), params.max_opening_m,
+                             normals=params.normals.field(mesh))
     n = prof.n_samples
     return table({
         "grasp_id": pa.array(ids, type=pa.int64()),
@@ -484,7 +509,7 @@ def _declare():
 
     return Stage("robustness", run, per="object",
                  inputs={"mesh": Loaded("objects"), "grasps": Table("grasps"), "rng": Rng()},
-                 outputs=("robustness",), params=RobustnessParams, version=1,
+                 outputs=("robustness",), params=RobustnessParams, version=2,
                  description="probability of force closure under pose, friction and centre-of-mass noise (METHODS A3)")
 
 

@@ -34,8 +34,10 @@ Inputs are cast to float32 once (scikit-learn's tree dtype); predictions use the
 Prediction: :func:`predict_proba_fast` traverses all trees at once over flat arrays
 (:class:`ForestArrays`), :func:`predict_one_fast` is a single-row path that evaluates three
 levels per step; :func:`predict_proba_reference` is the slow scikit-learn path they are
-tested against. Calibration is isotonic regression on validation predictions, stored as its
-breakpoints and applied with ``np.interp`` (clipped at the ends). Artifacts are npz + JSON with
+tested against. Calibration is isotonic regression on validation predictions made rank-preserving
+(:func:`fit_calibration`: interpolation between the PAV blocks' centroids and a 1e-6 tie-break by
+the raw score, so no two distinct raw scores tie), stored as its breakpoints and applied with
+``np.interp`` (clipped at the ends). Artifacts are npz + JSON with
 sha256 checksums; nothing is pickled.
 """
 from __future__ import annotations
@@ -87,6 +89,8 @@ __all__ = [
     "forest_files",
 ]
 
+#: ``ε`` of the calibration's tie-break ``(1 − ε)·m(p) + ε·p`` (:func:`fit_calibration`).
+CALIBRATION_TIE_BREAK = 1e-6
 #: Version of the artifact layout made by :func:`forest_files`.
 SCHEMA_VERSION = "graspforge.forest/1"
 _FOREST_NPZ, _CAL_NPZ, _META_JSON = "forest.npz", "calibration.npz", "forest.json"
@@ -252,8 +256,9 @@ class Calibration:
     Attributes
     ----------
     x_thresholds, y_thresholds : float64 (K,)
-        ``IsotonicRegression.X_thresholds_`` / ``y_thresholds_``; outside ``[x_0, x_{K-1}]``
-        the ends are held (``out_of_bounds="clip"``). The identity is ``([0, 1], [0, 1])``.
+        Breakpoints of the map (:func:`fit_calibration`: the isotonic blocks' centroids, plus
+        0 and 1, strictly increasing); outside ``[x_0, x_{K-1}]`` the ends are held. The
+        identity is ``([0, 1], [0, 1])``.
     """
 
     x_thresholds: np.ndarray
@@ -646,8 +651,23 @@ def predict_proba_reference(forest: Forest, X) -> np.ndarray:
 # --- calibration, acceptance, command score ------------------------------------------------
 
 
-def fit_calibration(p_val, y_val) -> Calibration:
-    """Isotonic map from validation forest scores to outcomes (``out_of_bounds="clip"``).
+def fit_calibration(p_val, y_val, *, tie_break: float = CALIBRATION_TIE_BREAK) -> Calibration:
+    """Rank-preserving isotonic map from validation forest scores to outcomes.
+
+    1. Isotonic regression (PAV) of ``y_val`` on ``p_val`` gives blocks of equal fitted value
+       (plateaus). Applied as a step function, a plateau ties every score inside it, and the
+       test ranking inside it is lost: the calibrated AUC falls below the raw one (on the
+       default run 0.882 → 0.877, within folds 0.891 → 0.867).
+    2. So the map is the linear interpolation between the blocks' *centroids* (mean validation
+       score of a block, its fitted value), which is strictly increasing between the first and
+       the last centroid (PAV block values strictly increase), held outside them.
+    3. A tie-break ``p_cal = (1 − ε)·m(p) + ε·p`` (``ε = tie_break``, 1e-6) makes it strictly
+       increasing on all of [0, 1], so it never ties two distinct raw scores and the
+       calibrated ranking equals the raw one exactly (AUC unchanged within a fold).
+
+    The result is still piecewise linear: its breakpoints are the centroids plus the ends 0 and
+    1, with ``y = (1 − ε)·m(x) + ε·x``; :func:`apply_calibration` interpolates them (clipped
+    outside [0, 1], where no forest score lies).
 
     Parameters
     ----------
@@ -655,11 +675,13 @@ def fit_calibration(p_val, y_val) -> Calibration:
         Raw forest probabilities on validation rows (never the training rows).
     y_val : int (N,)
         Their 0/1 labels.
+    tie_break : float
+        ``ε`` in [0, 1); 0 keeps the centroid map's flat ends.
 
     Returns
     -------
     Calibration
-        The fitted breakpoints ``X_thresholds_``, ``y_thresholds_``.
+        Strictly increasing breakpoints (``tie_break > 0``).
     """
     from sklearn.isotonic import IsotonicRegression
 
@@ -667,14 +689,26 @@ def fit_calibration(p_val, y_val) -> Calibration:
     y_val = np.asarray(y_val, dtype=np.float64)
     if p_val.ndim != 1 or p_val.shape != y_val.shape or p_val.size < 2:
         raise BadInput("calibration needs at least two validation scores with labels")
+    if not 0.0 <= tie_break < 1.0:
+        raise ValueError("tie_break must lie in [0, 1)")
     iso = IsotonicRegression(y_min=0.0, y_max=1.0, increasing=True, out_of_bounds="clip")
-    iso.fit(p_val, y_val)
-    return Calibration(np.asarray(iso.X_thresholds_, dtype=np.float64),
-                       np.asarray(iso.y_thresholds_, dtype=np.float64))
+    fitted = iso.fit(p_val, y_val).predict(p_val)
+    order = np.argsort(p_val, kind="stable")
+    ps, fs = p_val[order], fitted[order]
+    # PAV blocks: runs of equal fitted value in score order (equal scores share a block)
+    starts = np.flatnonzero(np.r_[True, fs[1:] != fs[:-1]])
+    xs = np.add.reduceat(ps, starts) / np.diff(np.r_[starts, ps.size])
+    ys = fs[starts]
+    if xs[0] > 0.0:
+        xs, ys = np.r_[0.0, xs], np.r_[ys[0], ys]
+    if xs[-1] < 1.0:
+        xs, ys = np.r_[xs, 1.0], np.r_[ys, ys[-1]]
+    ys = np.clip((1.0 - tie_break) * ys + tie_break * xs, 0.0, 1.0)
+    return Calibration(xs, ys)
 
 
 def apply_calibration(cal: Calibration, p) -> np.ndarray:
-    """``p_cal = Iso(p_RF)``: linear interpolation between breakpoints, ends held. (N,) → (N,)."""
+    """``p_cal``: linear interpolation between the breakpoints, ends held. (N,) → (N,)."""
     return np.interp(np.asarray(p, dtype=np.float64), cal.x_thresholds, cal.y_thresholds)
 
 

@@ -27,7 +27,9 @@ Documented choices
 - **Paired comparisons.** For each non-reference model, rows are paired with the reference's
   by ``candidate_id`` (``grasp_id`` on the PFC path); only candidates both models scored count.
   The per-cluster metric (``brier``: mean squared error of the score; ``accuracy``: fraction of
-  correct hard predictions; ``mae``: mean absolute error) is computed per cluster for both, and
+  correct hard predictions; ``mae``: mean absolute error; ``roc_auc``: the AUC of the cluster's
+  rows, ties one half, only clusters holding both classes, so ``n_clusters`` can be smaller)
+  is computed per cluster for both, and
   ``d_c = metric_model − metric_reference`` goes to the exact two-sided sign-flip test (Monte
   Carlo with ``n_mc`` draws beyond ``max_exact`` non-zero clusters; ``exact`` says which). Holm
   adjusts the p-values within each family ``f"{path}:{metric}"`` (the non-reference models).
@@ -86,7 +88,7 @@ PFC_METRICS: dict[str, str] = {"mae": "mae", "weighted_auc": "weighted_auc"}
 CONDITIONS = ("clean", "lighting", "depth_dropout", "calibration", "all")
 
 # per-cluster metrics of the paired comparisons: per-row score whose cluster mean is the metric
-_SCENE_COMPARE = ("brier", "accuracy", "mae")
+_SCENE_COMPARE = ("brier", "accuracy", "mae", "roc_auc")
 _PFC_COMPARE = ("mae", "brier")
 _MAX_EXACT_LIMIT = 44                     # statistics.sign_flip_test's exact enumeration limit
 
@@ -117,7 +119,8 @@ class EvaluationParams:
         Model name written for the replica (robustness) metrics: the forest that scored them.
     scene_comparison_metrics : tuple of str
         Per-scene metrics compared (each its own Holm family ``scene:<metric>``); from
-        ``brier``, ``accuracy``, ``mae``.
+        ``brier``, ``accuracy``, ``mae``, ``roc_auc`` (the AUC within each scene, over the
+        scenes that hold both classes).
     pfc_comparison_metrics : tuple of str
         Per-object metrics compared on the PFC path (``mae``, ``brier`` = squared error).
     pfc_reference_model : str
@@ -137,7 +140,7 @@ class EvaluationParams:
     tau_r_m: float = 0.0
     reference_model: str = "forest"
     replica_model: str = "forest"
-    scene_comparison_metrics: tuple[str, ...] = ("brier", "accuracy")
+    scene_comparison_metrics: tuple[str, ...] = ("brier", "accuracy", "roc_auc")
     pfc_comparison_metrics: tuple[str, ...] = ("mae",)
     pfc_reference_model: str = "forest"
     max_exact: int = 30
@@ -317,6 +320,19 @@ def _row_score(metric: str, y: np.ndarray, p: np.ndarray, threshold: float) -> n
     raise BadInput(f"unknown comparison metric {metric!r}")
 
 
+def _cluster_auc(y: np.ndarray, p: np.ndarray, codes: np.ndarray) -> np.ndarray:
+    """AUC of every cluster's rows (NaN where a cluster lacks a class), ``(max code + 1,)``."""
+    out = np.full(int(codes.max()) + 1 if codes.size else 0, np.nan)
+    order = np.argsort(codes, kind="stable")
+    c = codes[order]
+    starts = np.flatnonzero(np.r_[True, c[1:] != c[:-1]]) if c.size else np.zeros(0, int)
+    for a, b in zip(starts, np.r_[starts[1:], c.size]):
+        rows = order[a:b]
+        if 0 < y[rows].sum() < rows.size:
+            out[c[a]] = st.roc_auc(y[rows], p[rows])
+    return out
+
+
 def _comparison_rows(path: str, by_model: dict, reference: str, metrics: tuple[str, ...],
                      params: EvaluationParams, seed: int, what: str, id_name: str) -> list[dict]:
     """Paired sign-flip tests of every non-reference model against ``reference``, Holm per family.
@@ -346,9 +362,16 @@ def _comparison_rows(path: str, by_model: dict, reference: str, metrics: tuple[s
         for m in others:
             im, ir = paired[m]
             _, _, y_m, p_m = by_model[m]
-            diff = (_row_score(metric, y_m[im], p_m[im], params.threshold)
-                    - _row_score(metric, y_r[ir], p_r[ir], params.threshold))
-            _, d = st.per_cluster(diff, codes_r[ir], reduce="mean")
+            if metric == "roc_auc":   # per-cluster AUC: clusters holding both classes
+                a_m = _cluster_auc(y_r[ir], p_m[im], codes_r[ir])
+                a_r = _cluster_auc(y_r[ir], p_r[ir], codes_r[ir])
+                d = (a_m - a_r)[np.isfinite(a_r)]
+                if d.size == 0:
+                    continue
+            else:
+                diff = (_row_score(metric, y_m[im], p_m[im], params.threshold)
+                        - _row_score(metric, y_r[ir], p_r[ir], params.threshold))
+                _, d = st.per_cluster(diff, codes_r[ir], reduce="mean")
             res = st.sign_flip_test(d, max_exact=params.max_exact, n_mc=params.n_mc,
                                     rng=_rng(seed, "signflip", family, m))
             block.append({"path": path, "family": family, "model": m, "reference": reference,
@@ -579,7 +602,7 @@ def _declare():
                  inputs={"scene_predictions": Dataset("scene_predictions", optional=True),
                          "replica_predictions": Dataset("replica_predictions", optional=True),
                          "pfc_predictions": Dataset("pfc_predictions", optional=True), "seed": Seed()},
-                 outputs=("metrics", "comparisons", "acceptance"), params=EvaluationParams, version=1,
+                 outputs=("metrics", "comparisons", "acceptance"), params=EvaluationParams, version=2,
                  description="bootstrap intervals, Holm-corrected comparisons and acceptance of every model (METHODS E)")
 
 

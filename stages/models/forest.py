@@ -7,9 +7,12 @@ What :func:`scene_forest` does, for ``n_folds`` outer folds by scene (no scene i
    (no depth under a footprint, for example) are filled with the *training part's* column
    medians, fitted inside each fold.
 2. The training part is split again by scene into a fitting part and a validation part
-   (``validation_fraction``). The balanced forest (:mod:`.forest`) is fitted on the fitting
-   part, one task per chunk of trees (``map``), and calibrated (isotonic) on the validation
-   part; the test part gets ``forest_uncalibrated`` (p_RF) and ``forest`` (p_cal).
+   (``validation_fraction``). The balanced forest (:mod:`.balanced_forest`) is fitted on the
+   fitting part, one task per chunk of trees (``map``), and its validation scores fit the
+   rank-preserving isotonic map. Then (``refit``, METHODS D) the forest is refitted on the
+   whole training part with the same tree seeds (NaN filled with the training part's
+   medians), and that forest scores the test part: ``forest_uncalibrated`` (p_RF) and
+   ``forest`` (p_cal, the map above applied to it).
 3. Each baseline (:mod:`.baselines`) is fitted on the whole training part (the same rows the
    forest saw, fitting + validation) and scores the test part.
 4. Robustness: the calibrated forest of the fold scores every test candidate under each of its
@@ -84,6 +87,13 @@ class SceneForestParams:
         The balanced forest itself (METHODS D): trees, bootstrap, calibration and the
         acceptance thresholds (``tau_r`` in metres of reach margin). Set one field as
         ``--set forest.model.n_trees=100`` or ``params: {forest: {model: {n_trees: 100}}}``.
+    refit : bool
+        Refit each outer fold's forest on its whole training part (fitting + validation, the
+        same tree seeds) after the calibration map was fitted on the validation predictions of
+        the forest of the fitting part (METHODS D: "after selection, refit on train +
+        validation"); the refitted forest scores the test part. False: the fitting part's
+        forest scores it (what version 1 of the stage did: 25 % fewer training scenes than the
+        baselines, which see the whole training part).
     trees_per_task : int
         Trees fitted by one task (a task is ~tens of ms of work; one tree would drown the
         scheduler in overhead).
@@ -101,6 +111,7 @@ class SceneForestParams:
     n_folds: int = 5
     validation_fraction: float = 0.25
     model: ForestParams = ForestParams()
+    refit: bool = True
     trees_per_task: int = 50
     baselines: tuple[str, ...] = BASELINES
     ablations: tuple[str, ...] = ()
@@ -335,6 +346,10 @@ def scene_forest(descriptors: pa.Table, labels: pa.Table, replicas: dict[str, An
             raise BadInput(f"fold {k}: the fitting part has a single class; use fewer folds "
                            f"(params.forest.n_folds) or more scenes")
         med = _medians(X[fit_rows])
+        # the scoring forest: refitted on the whole training part (fit + validation, METHODS D)
+        refit = k < n_folds and params.refit
+        score_rows = train if refit else fit_rows
+        score_med = _medians(X[score_rows]) if refit else med
         seeds = _seeds(seed, k, fp.n_trees)  # the same trees' seeds for every variant: paired
         spans = {}
         for v, (cols_of, fpv) in variants.items():
@@ -342,11 +357,15 @@ def scene_forest(descriptors: pa.Table, labels: pa.Table, replicas: dict[str, An
                 continue  # only the selected forest becomes the run's model
             cols = cols_of[k if k < n_folds else -1]
             first = len(tree_items)
-            for s in range(0, fp.n_trees, chunk):
+            for s in range(0, fp.n_trees, chunk):   # the calibration forest (fitting part)
                 tree_items.append((fit_rows, cols, med, seeds[s:s + chunk], fpv))
-            spans[v] = (first, len(tree_items), cols, fpv)
+            mid = len(tree_items)
+            if refit:                                 # the scoring forest, the same tree seeds
+                for s in range(0, fp.n_trees, chunk):
+                    tree_items.append((score_rows, cols, score_med, seeds[s:s + chunk], fpv))
+            spans[v] = (first, mid, len(tree_items), cols, fpv)
         plans.append({"train": train, "test": test, "fit": fit_rows, "val": val_rows, "med": med,
-                      "spans": spans})
+                      "score_med": score_med, "spans": spans})
         if k < n_folds:
             for b, name in enumerate(params.baselines):
                 base_items.append((name, train, test, bparams, _sub_seed(seed, 3, k, b)))
@@ -372,7 +391,7 @@ def scene_forest(descriptors: pa.Table, labels: pa.Table, replicas: dict[str, An
         rep_index = {int(c): i for i, c in enumerate(np.asarray(replicas["candidate_id"]))}
     final = final_cols = None
     for k, pl in enumerate(plans):
-        for v, (a, b, cols, fpv) in pl["spans"].items():
+        for v, (a, b, c, cols, fpv) in pl["spans"].items():
             trees = [t for chunk_trees in fitted[a:b] for t in chunk_trees]
             forest = forest_from_trees(trees, n_features=len(cols), params=fpv)
             if k == n_folds:
@@ -381,6 +400,10 @@ def scene_forest(descriptors: pa.Table, labels: pa.Table, replicas: dict[str, An
             test, med = pl["test"], pl["med"]
             raw_val = predict_proba_fast(forest.arrays, _filled(X[pl["val"]][:, cols], med[cols]))
             cal = _calibration(raw_val, y[pl["val"]], fp)
+            if c > b:  # the refitted forest scores the test part with the calibration above
+                trees = [t for chunk_trees in fitted[b:c] for t in chunk_trees]
+                forest = forest_from_trees(trees, n_features=len(cols), params=fpv)
+                med = pl["score_med"]
             raw = predict_proba_fast(forest.arrays, _filled(X[test][:, cols], med[cols]))
             parts.append(block(test, k, v, apply_calibration(cal, raw)))
             if v == "forest":
@@ -400,7 +423,7 @@ def scene_forest(descriptors: pa.Table, labels: pa.Table, replicas: dict[str, An
     info = {"fit_seconds": fit_seconds, "folds": n_folds, "rows": n,
             "positives": int(y.sum()), "hard_negatives": int(hard.sum()),
             "tasks": len(tree_items) + len(base_items), "features": int(len(final_cols)),
-            "features_per_fold": [int(len(pl["spans"]["forest"][2])) for pl in plans[:n_folds]]}
+            "features_per_fold": [int(len(pl["spans"]["forest"][3])) for pl in plans[:n_folds]]}
     splits = [{part: cid[pl[part]] for part in ("fit", "val", "test")} for pl in plans[:n_folds]]
     names = tuple(d.name for d in REGISTRY)
     return SceneForestResult(predictions=predictions, replica_predictions=rpred, forest=final,
@@ -577,7 +600,7 @@ def _declare():
                          "descriptor_notes": UnitNotes("descriptors"),
                          "seed": Seed(), "split_seed": Seed("outer-splits"), "map": MapInput()},
                  outputs=("scene_predictions", "replica_predictions", "forest_model"),
-                 params=SceneForestParams, version=1, load=load_artifact,
+                 params=SceneForestParams, version=2, load=load_artifact,
                  description="the balanced, calibrated scene forest with baselines and ablations, out of fold (METHODS D)")
 
 

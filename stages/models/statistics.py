@@ -912,6 +912,9 @@ def sign_flip_test(d, *, max_exact: int = 30, n_mc: int = 100_000,
         return SignFlipResult(1.0, t_obs, 0, "trivial", 0)
     a = np.abs(nz)
     tol = 1e-9 * float(a.sum())
+    if t_obs <= tol:  # Σd = 0: every sign pattern reaches |T| >= T_obs (and hi/lo would overlap)
+        return SignFlipResult(1.0, t_obs, n, "exact" if n <= max_exact or method == "exact"
+                              else "monte_carlo", 0)
     if method == "auto":
         method = "exact" if n <= max_exact else "monte_carlo"
     if method == "exact":
