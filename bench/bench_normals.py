@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from _cpu import pin_one_core
 from graspforge.stages.common.geometry import cast_first, intersector
 from graspforge.stages.common.normals import NormalField
 from graspforge.stages.mesh.objects import prepare_object
@@ -46,13 +47,6 @@ RADII = (0.001, 0.002, 0.003)
 SIGMAS = (0.0, 0.0001, 0.0005)
 
 
-def _pin_one_core() -> str:
-    try:
-        cpu = min(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, {cpu})
-        return f"pinned to CPU {cpu}"
-    except (AttributeError, OSError):  # pragma: no cover - not Linux
-        return "not pinned (no sched_setaffinity)"
 
 
 def _angle_deg(a, b):
@@ -267,7 +261,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--skip-analytic", action="store_true")
     args = ap.parse_args()
-    print(f"bench_normals: {_pin_one_core()}; load average {os.getloadavg()[0]:.1f}")
+    print(f"bench_normals: {pin_one_core()}; load average {os.getloadavg()[0]:.1f}")
     table = None if args.skip_analytic else agreement()
     real_scans(args.names, args.contacts, args.reps)
     if table:

@@ -26,13 +26,13 @@ The process pins itself to one CPU first, so every figure is per core. Steps:
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import time
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+from _cpu import pin_one_core
 from graspforge.stages.models import forest_arrays as _fa
 from graspforge.stages.models.balanced_forest import predict_one_fast, predict_proba_fast
 from graspforge.stages.mesh.grasps import GraspParams, sample_grasps
@@ -59,13 +59,6 @@ LABEL_REPS = 3  # robustness timed as the median of this many runs per object
 PAPER_MS = 0.21
 
 
-def _pin_one_core() -> str:
-    try:
-        cpu = min(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, {cpu})
-        return f"pinned to CPU {cpu}"
-    except (AttributeError, OSError):  # pragma: no cover - not Linux
-        return "not pinned (no sched_setaffinity)"
 
 
 def _median_call(fn, reps: int, warm: int = 20) -> float:
@@ -120,7 +113,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=1000, help="single-row calls timed (>= 200)")
     args = ap.parse_args()
     reps = max(200, args.reps)
-    print(f"bench_pfc: {_pin_one_core()}; {len(args.names)} YCB objects, {args.grasps} grasps "
+    print(f"bench_pfc: {pin_one_core()}; {len(args.names)} YCB objects, {args.grasps} grasps "
           "each, robustness N = 100 (dexnet2016)")
     pairs, t_rob, t_patch, n = build_pairs(args.names, args.grasps)
     label_ms = t_rob / n * 1e3

@@ -22,7 +22,6 @@ too). Figures are medians of repeated ``time.perf_counter`` timings:
 from __future__ import annotations
 
 import math
-import os
 import statistics
 import sys
 import time
@@ -31,6 +30,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from _cpu import pin_one_core
 from graspforge.stages.common.geometry import center_of_mass, intersector
 from graspforge.stages.common.tables import column_vec3
 from graspforge.stages.mesh.grasps import GraspParams, sample_grasps
@@ -50,13 +50,6 @@ OPENING = RobustnessParams().max_opening_m
 WARM_REPS, COLD_REPS, REF_REPS = 9, 5, 3
 
 
-def _pin_one_core() -> str:
-    try:
-        cpu = min(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, {cpu})
-        return f"pinned to CPU {cpu}"
-    except (AttributeError, OSError):  # pragma: no cover - not Linux
-        return "not pinned (no sched_setaffinity)"
 
 
 def _median_time(fn, reps, setup=None):
@@ -144,7 +137,7 @@ def _vec_per_sample(mesh, grasps, base, prof):
 # ---------------------------------------------------------------- main
 
 def main() -> None:
-    print(f"bench_robustness: {_pin_one_core()}; N = 100 (dexnet2016), {N_GRASPS} grasps/object")
+    print(f"bench_robustness: {pin_one_core()}; N = 100 (dexnet2016), {N_GRASPS} grasps/object")
     prof = PROFILES["dexnet2016"]
     params = RobustnessParams()
     seed = 1
