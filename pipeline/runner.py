@@ -127,8 +127,9 @@ def package_versions() -> dict[str, str]:
     from importlib.metadata import PackageNotFoundError, version
 
     out = {"python": platform.python_version(), "graspforge": __version__}
+    # every library whose results end up in a dataset (the physics check: mujoco, coacd)
     for name in ("numpy", "scipy", "trimesh", "embreex", "python-fcl", "pyarrow", "zarr",
-                 "dask", "distributed", "duckdb"):
+                 "dask", "distributed", "duckdb", "scikit-learn", "xgboost-cpu", "mujoco", "coacd"):
         try:
             out[name] = version(name)
         except PackageNotFoundError:

@@ -75,7 +75,8 @@ def test_manifest_records_config_versions_and_inputs(small):
         assert man["inputs"][oid]["sha256"] == hashlib.sha256(src.read_bytes()).hexdigest()
     assert man["params"]["grasps"]["n_grasps"] == 20
     assert man["params"]["robustness"]["profile"] == "dexnet2016"
-    assert {"numpy", "trimesh", "pyarrow", "dask", "python-fcl"} <= set(man["versions"])
+    assert {"numpy", "trimesh", "pyarrow", "dask", "python-fcl", "mujoco", "coacd"} <= set(man["versions"])
+    assert "not installed" not in {man["versions"][k] for k in ("mujoco", "coacd", "scikit-learn", "xgboost-cpu")}
     assert man["committed"] and man["stages"]["objects"]["computed"] == len(MESHES)
     assert json.loads((store_root / "current.json").read_text())["committed_by"] == result.run_id
 
