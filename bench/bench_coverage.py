@@ -24,15 +24,13 @@ import argparse
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
+from _common import YCB, ycb_object
 
 from graspforge.stages.mesh.grasp_coverage import coverage_reason
 from graspforge.stages.mesh.grasps import GraspParams, sample_grasps
-from graspforge.stages.mesh.objects import prepare_object
 
-YCB = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "meshes" / "ycb"
 MIN_GRASPS = 50
 
 
@@ -68,10 +66,8 @@ def main(argv=None) -> int:
     print("-" * len(hdr))
     rows, ratios = [], []
     for name in names:
-        p = YCB / name / "textured.obj"
         try:
-            mesh = prepare_object(p.read_bytes(), "obj", object_id=name, source="ycb", path=str(p),
-                                  units="m").mesh
+            mesh = ycb_object(name).mesh
         except Exception as exc:  # noqa: BLE001 - a scan the objects stage quarantines
             print(f"{name:24s} quarantined: {exc}")
             continue

@@ -30,11 +30,10 @@ import sys
 import time
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
-from pathlib import Path
 
 import numpy as np
+from _common import YCB
 
-YCB = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "meshes" / "ycb"
 
 
 def _pin(i: int) -> None:
@@ -158,7 +157,6 @@ def main() -> None:
             print(f"  skipped {r['name']}: {r['error']}")
     n = sum(r["n"] for r in ok)
     t_sim = sum(r["t_sim"] for r in ok)
-    t_pfc = sum(r["t_pfc"] for r in ok)
     t_coacd = [r["t_coacd"] for r in ok]
     print(f"{len(ok)} objects, {n} simulated grasps, {a.jobs} jobs, wall {wall:.0f} s "
           f"(load average at the end {os.getloadavg()[0]:.1f})")

@@ -31,17 +31,14 @@ import argparse
 import os
 import statistics
 import time
-from pathlib import Path
 
 import numpy as np
 import trimesh
 
-from _cpu import pin_one_core
+from _common import YCB, pin_one_core, ycb_object
 from graspforge.stages.common.geometry import cast_first, intersector
 from graspforge.stages.common.normals import NormalField
-from graspforge.stages.mesh.objects import prepare_object
 
-YCB = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "meshes" / "ycb"
 NAMES = ["025_mug", "006_mustard_bottle", "003_cracker_box", "011_banana", "048_hammer"]
 RADII = (0.001, 0.002, 0.003)
 SIGMAS = (0.0, 0.0001, 0.0005)
@@ -194,9 +191,7 @@ def real_scans(names, n_contacts, reps):
         if not p.exists():
             print(f"{name}: not found under {YCB}")
             continue
-        o = prepare_object(p.read_bytes(), "obj", object_id=name, source="ycb", path=str(p),
-                           units="m")
-        meshes.append((name, o.mesh))
+        meshes.append((name, ycb_object(name).mesh))
     for name, m in list(meshes):
         if name == "025_mug":
             meshes.append(("025_mug x16 (subdiv)", m.subdivide().subdivide()))

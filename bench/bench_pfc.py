@@ -28,15 +28,13 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-from _cpu import pin_one_core
+from _common import YCB, pin_one_core, ycb_object
 from graspforge.stages.models import forest_arrays as _fa
 from graspforge.stages.models.balanced_forest import predict_one_fast, predict_proba_fast
 from graspforge.stages.mesh.grasps import GraspParams, sample_grasps
-from graspforge.stages.mesh.objects import prepare_object
 from graspforge.stages.mesh.patch_pairs import join_patch_pairs
 from graspforge.stages.mesh.patches import extract_patches
 from graspforge.stages.models.pfc_model import (
@@ -51,7 +49,6 @@ from graspforge.stages.models.pfc_model import (
 )
 from graspforge.stages.mesh.robustness import RobustnessParams, label_robustness
 
-YCB = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "meshes" / "ycb"
 NAMES = ["006_mustard_bottle", "003_cracker_box", "011_banana", "048_hammer",
          "021_bleach_cleanser", "005_tomato_soup_can", "040_large_marker", "017_orange",
          "037_scissors"]
@@ -82,8 +79,7 @@ def build_pairs(names, n_grasps: int):
         if not p.exists():
             print(f"{name:22s} missing ({p})")
             continue
-        obj = prepare_object(p.read_bytes(), "obj", object_id=name, source="ycb", path=str(p),
-                             units="m")
+        obj = ycb_object(name)
         g = sample_grasps(obj.mesh, object_id=name, params=GraspParams(n_grasps=n_grasps),
                           rng=np.random.default_rng(0))
         if g.num_rows == 0:

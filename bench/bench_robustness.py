@@ -25,21 +25,18 @@ import math
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from _cpu import pin_one_core
+from _common import pin_one_core, ycb_object
 from graspforge.stages.common.geometry import center_of_mass, intersector
 from graspforge.stages.common.tables import column_vec3
 from graspforge.stages.mesh.grasps import GraspParams, sample_grasps
-from graspforge.stages.mesh.objects import prepare_object
 from graspforge.stages.mesh.patches import extract_patches
 from graspforge.stages.mesh.robustness import (PROFILES, RobustnessParams, draw_perturbations,
                                           grasp_keys, label_robustness)
 
-YCB = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "meshes" / "ycb"
 NAMES = sys.argv[1:] or ["006_mustard_bottle", "003_cracker_box", "011_banana", "048_hammer",
                          "021_bleach_cleanser"]
 N_GRASPS = 200
@@ -150,9 +147,7 @@ def main() -> None:
     print("-" * len(hdr))
     rows = []
     for name in NAMES:
-        p = YCB / name / "textured.obj"
-        obj = prepare_object(p.read_bytes(), "obj", object_id=name, source="ycb", path=str(p),
-                             units="m")
+        obj = ycb_object(name)
         mesh = obj.mesh
 
         def sample(m):
