@@ -59,7 +59,7 @@ def main() -> None:
         c = cands.slice(0, n)
         compute_descriptors(fr, c, params=dp)  # warm-up
         tot, sec, own = [], {g: [] for g in GROUPS}, {g: [] for g in GROUPS}
-        prep = {"color": [], "depth": []}
+        prep = {"geometry": [], "color": [], "depth": []}
         for _ in range(reps):
             t0 = time.perf_counter()
             res = compute_descriptors(fr, c, params=dp)

@@ -3,7 +3,7 @@
 On the frames and candidates of a built store (the default run's, by default), pinned to one
 CPU core, median over frames of ``repeats`` runs each:
 
-- every descriptor group's own time per scene and the shared preparations (colour, depth);
+- every descriptor group's own time per scene and the shared preparations (geometry, colour, depth);
 - the scoring time per scene of the store's fitted forest (``forest_model``) with the
   compiled kernel, against scikit-learn-free numpy traversal as the in-process baseline.
 
@@ -52,7 +52,9 @@ def main() -> None:
     frames = store.read_dataset("frames", cur["frames"])
     cands = store.read_dataset("candidates", cur["candidates"]).to_pandas()
     desc = store.read_dataset("descriptors", cur["descriptors"]).to_pandas()
-    model = store.read_dataset("forest_model", cur["forest_model"])
+    from graspforge.stages.models.forest import load_artifact
+
+    model = load_artifact("forest_model", store.read_dataset("forest_model", cur["forest_model"]))
     med = np.load(store.root / cur["forest_model"]["path"] / "medians.npy")
     import pyarrow as pa
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import re
+import time
 
 import numpy as np
 import pytest
@@ -9,7 +10,7 @@ import pytest
 from graspforge import schemas
 from graspforge.schemas.descriptors import GROUPS, RADII_PX, REGISTRY, by_group, names
 from graspforge.stages.scene.candidates import make_candidates
-from graspforge.stages.scene.descriptors import (DescriptorParams, compute_descriptors,
+from graspforge.stages.scene.descriptors import (GROUP_PREPS, DescriptorParams, compute_descriptors,
                                            descriptor_table)
 from graspforge.stages.scene.rgbd import Frame
 from graspforge.stages.common.gripper import FRANKA_PANDA
@@ -184,12 +185,21 @@ def test_finite_with_holes_and_border_candidates():
 def test_table_schema_and_timings():
     fr = scene_frame(SHAPE, spheres=[((0.5, 0.0, 0.04), 0.04)])
     cand = make_candidates(fr, [160, 150], [120, 110], [0.0, 1.0], 0.06)
+    t0 = time.perf_counter()
     res = compute_descriptors(fr, cand, params=P)
+    wall = time.perf_counter() - t0
     tab = descriptor_table(cand, res.values)
     assert tab.schema.equals(schemas.descriptors_schema())
     assert tab.column("candidate_id").to_pylist() == cand.column("candidate_id").to_pylist()
     assert set(res.seconds) == set(GROUPS) and all(s > 0 for s in res.seconds.values())
     assert res.subset_seconds(GROUPS) <= sum(res.seconds.values()) + 1e-12
+    # every preparation is timed once, in its own interval: the cost of all groups is at most the
+    # call's wall time and no subset costs more than all groups (a preparation counted twice did)
+    assert set(res.prep_seconds) == {p for g in GROUPS for p in GROUP_PREPS[g]}
+    assert res.subset_seconds(GROUPS) <= wall
+    for g in GROUPS:
+        assert res.subset_seconds([g]) <= res.subset_seconds(GROUPS)
+        assert res.subset_seconds([g]) == pytest.approx(res.seconds[g], rel=1e-12)
     empty = compute_descriptors(fr, cand.slice(0, 0), params=P)
     assert empty.values.shape == (0, len(REGISTRY))
     assert descriptor_table(cand.slice(0, 0), empty.values).schema.equals(

@@ -212,7 +212,7 @@ def test_ablations_give_consistent_results(sdata, kw):
 
 LAT = {"k_grid": (1, 2, 3, 4, 5, 6, 7, 8), "gamma": 0.0,
        "group_seconds": {"a": 0.001, "d": 0.0, "g": 0.0, "q": 0.0, "r": 5.0},
-       "prep_seconds": {"color": 0.001, "depth": 0.5}, "forest_seconds": 0.0002}
+       "prep_seconds": {"geometry": 0.02, "color": 0.001, "depth": 0.5}, "forest_seconds": 0.0002}
 
 
 @pytest.fixture(scope="module")
@@ -248,8 +248,9 @@ def test_t_inf_by_hand(ldata):
     prep_of = {"a": "color", "d": "depth", "g": "depth", "q": "depth", "r": "depth"}
     for k, t in zip(res.curve["k"], res.curve["t_inf"]):
         need = {fam[j] for j in order[:k]}
+        # the geometry is shared by every group: counted once whatever the groups
         want = sum(gs[g] for g in need) + sum(ps[p] for p in {prep_of[g] for g in need}) \
-            + LAT["forest_seconds"]
+            + ps["geometry"] + LAT["forest_seconds"]
         assert t == pytest.approx(want, rel=1e-12)
 
 

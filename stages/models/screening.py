@@ -79,7 +79,7 @@ VARIANTS = ("no_stability", "marginal", "no_latency", "impurity_ranked", "permut
 Map = Callable[[Callable[..., Any], Sequence[tuple], dict[str, Any]], list[Any]]
 
 _DEFAULT_GROUP_SECONDS = {"a": 0.010, "d": 0.030, "g": 0.025, "q": 0.028, "r": 0.035}
-_DEFAULT_PREP_SECONDS = {"color": 0.004, "depth": 0.040}
+_DEFAULT_PREP_SECONDS = {"geometry": 0.035, "color": 0.004, "depth": 0.012}
 
 # spawn-key tags of the random streams (stable: changing one changes results)
 _TAG_INNER, _TAG_MI, _TAG_TREES, _TAG_CPI = 1, 2, 3, 4

@@ -61,9 +61,11 @@ Conventions and choices:
   ``neighbor_far_m`` (also the value when there is no other object).
 
 Timing: ``DescriptorResult.seconds[g]`` is the wall time (``time.perf_counter``) group g would
-cost on its own: its own work plus the shared preparations it needs (the colour integral images
-for a; the depth integral images for d, g, q, r). Shared work is thus counted in every group
-that needs it; :meth:`DescriptorResult.subset_seconds` gives the exact cost of a set of groups.
+cost on its own: its own work plus the shared preparations it needs (the candidate geometry and
+regions of interest for every group; the colour integral images for a; the depth integral images
+for d, g, q, r). Shared work is thus counted in every group that needs it;
+:meth:`DescriptorResult.subset_seconds` gives the exact cost of a set of groups, each
+preparation counted once (so it never exceeds the cost of all groups).
 """
 from __future__ import annotations
 
@@ -89,7 +91,8 @@ __all__ = ["DescriptorParams", "DescriptorResult", "compute_descriptors", "descr
 
 #: Shared preparations each group needs (see the module docstring on timing).
 GROUP_PREPS: dict[str, tuple[str, ...]] = {
-    "a": ("color",), "d": ("depth",), "g": ("depth",), "q": ("depth",), "r": ("depth",)}
+    "a": ("geometry", "color"), "d": ("geometry", "depth"), "g": ("geometry", "depth"),
+    "q": ("geometry", "depth"), "r": ("geometry", "depth")}
 
 _FILL_RADII = (2, 4, 8, 16, 32, 64)
 
@@ -762,19 +765,18 @@ def compute_descriptors(frame: Frame, candidates: pa.Table, *, params: Descripto
     if C == 0:
         z = {g: 0.0 for g in GROUPS}
         return DescriptorResult(np.zeros((0, D), dtype=np.float32), dict(z), dict(z),
-                                {"color": 0.0, "depth": 0.0})
+                                {"geometry": 0.0, "color": 0.0, "depth": 0.0})
     clock = time.perf_counter
     t0 = clock()
     geo = _geometry(frame, candidates, params, gripper)
     roi = _roi(frame, geo, params, gripper)
-    t_geo = clock() - t0
-    prep, own = {}, {}
+    prep, own = {"geometry": clock() - t0}, {}
     t0 = clock()
     col = _Color(frame.color, roi)
-    prep["color"] = clock() - t0 + t_geo
+    prep["color"] = clock() - t0
     t0 = clock()
     dep = _Depth(frame, params, roi)
-    prep["depth"] = clock() - t0 + t_geo
+    prep["depth"] = clock() - t0
     vals: dict[str, np.ndarray] = {}
     for name, fn in (("a", lambda: _group_a(col, geo)),
                      ("d", lambda: _group_d(dep, geo, params)),
