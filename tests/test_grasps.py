@@ -311,3 +311,51 @@ def test_stored_contact_normals_follow_the_surface_on_a_noisy_scan():
         err[mode] = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", n, radial), -1, 1))).mean()
     assert GraspParams().normals.mode == "smoothed"
     assert err["smoothed"] < 0.5 * err["face"], err
+
+
+def _fcl_only(collider, centers, axes, approaches):
+    """Reference: every pose through fcl, box by box (no vectorised proof)."""
+    import fcl
+
+    rots, ctrs, _ = gripper_boxes(centers, axes, approaches, collider.spec)
+    out = np.ones(len(ctrs), dtype=bool)
+    for p in range(len(ctrs)):
+        for b in range(3):
+            collider._boxes[b].setTransform(fcl.Transform(rots[p, 0], ctrs[p, b]))
+            if fcl.collide(collider._boxes[b], collider._object, collider._request,
+                           fcl.CollisionResult()):
+                out[p] = False
+                break
+    return out
+
+
+@pytest.mark.parametrize("shape", ["sphere", "ycb_mug"])
+def test_vertex_proof_agrees_with_fcl_pose_for_pose(shape):
+    from graspforge.stages.common.collision import Collider
+
+    if shape == "sphere":
+        mesh = trimesh.creation.icosphere(subdivisions=4, radius=0.03)
+    else:
+        from graspforge.stages.mesh.objects import prepare_object
+
+        p = REPO.parent / "shared" / "data" / "meshes" / "ycb" / "025_mug" / "textured.obj"
+        mesh = prepare_object(p.read_bytes(), "obj", object_id="mug", source="ycb", path="",
+                              units="m").mesh
+    rng = np.random.default_rng(7)
+    n = 600
+    centers = mesh.bounds.mean(axis=0) + rng.uniform(-0.08, 0.08, (n, 3))
+    axes = rng.normal(size=(n, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    app = np.cross(axes, rng.normal(size=(n, 3)))
+    app /= np.linalg.norm(app, axis=1, keepdims=True)
+    coll = Collider(mesh, FRANKA_PANDA)
+    rots, ctrs, _ = gripper_boxes(centers, axes, app, FRANKA_PANDA)
+    proof = coll._holds_a_vertex(rots[:, 0], ctrs)
+    want = _fcl_only(coll, centers, axes, app)
+    assert 0.2 < want.mean() < 0.9          # both outcomes are exercised
+    assert proof.sum() > 0.2 * (~want).sum()  # the proof settles a good share of the collisions
+    assert not (proof & want).any()          # it never calls a free pose colliding
+    np.testing.assert_array_equal(coll.free(centers, axes, app), want)
+    # the sphere in closed form: a pose with the palm centre inside the ball collides
+    if shape == "sphere":
+        assert not want[np.linalg.norm(ctrs[:, 2], axis=1) < 0.03].any()
