@@ -43,9 +43,9 @@ params:
     variants: [no_stability, marginal, no_latency, impurity_ranked, permutation_ranked]
     # the measured latency profile of J(k) (python bench/bench_latency_profile.py --store store,
     # 24 default scenes of 30 candidates, one core): fixed numbers keep the selection
-    # deterministic whatever the machine's load during a run. The candidate geometry (1.36 ms,
-    # measured again on 2026-12-18) was counted inside both colour and depth; it is its own
-    # preparation now, taken out of those two
-    group_seconds: {a: 0.00099, d: 0.00452, g: 0.00100, q: 0.00179, r: 0.00669}
-    prep_seconds: {geometry: 0.00136, color: 0.03763, depth: 0.04515}
-    forest_seconds: 0.000150
+    # deterministic whatever the machine's load during a run. Measured again on 2026-12-18
+    # after the integral images sum only what the windows read (issue 17: 93.8 -> 31.6 ms per
+    # scene); the candidate geometry is its own preparation
+    group_seconds: {a: 0.00079, d: 0.00109, g: 0.00072, q: 0.00336, r: 0.00371}
+    prep_seconds: {geometry: 0.00122, color: 0.01010, depth: 0.01051}
+    forest_seconds: 0.000114

@@ -213,3 +213,180 @@ def test_params_validated():
         DescriptorParams(line_samples=40)
     with pytest.raises(ValueError):
         DescriptorParams(neighbor_far_m=0)
+
+
+# -- exact integral images (issue 17) ----------------------------------------------------------
+def _reference_integral(stack):
+    """The previous implementation's integral images: zero-padded, cumsum down then along."""
+    S = np.zeros((stack.shape[0], stack.shape[1] + 1, stack.shape[2] + 1), dtype=np.float64)
+    np.cumsum(stack, axis=1, out=S[:, 1:, 1:])
+    np.cumsum(S[:, 1:, 1:], axis=2, out=S[:, 1:, 1:])
+    return S
+
+
+def _random_integral(rng, n, h, w, roi, dtype=np.float64):
+    from graspforge.stages.scene.descriptors import _Integral
+
+    v0, v1, u0, u1 = roi
+    if dtype == np.float64:
+        stack = rng.normal(size=(n, v1 - v0, u1 - u0)) * 10.0 ** rng.integers(-3, 3, size=(n, 1, 1))
+    else:
+        stack = rng.integers(0, 2, size=(n, v1 - v0, u1 - u0)).astype(dtype)
+    I = _Integral(n, roi, (h, w), dtype=dtype)
+    I.planes[...] = np.moveaxis(stack, 0, 1)
+    I.accumulate()
+    return I, stack
+
+
+def _windows(rng, h, w, roi, m):
+    """Random pixels whose windows of every radius (clipped to the image) lie in ``roi``,
+    including the image borders."""
+    v0, v1, u0, u1 = roi
+    iu = rng.integers(u0, u1, size=m)
+    iv = rng.integers(v0, v1, size=m)
+    iu[:4] = [u0, u1 - 1, u0, u1 - 1]
+    iv[:4] = [v0, v1 - 1, v1 - 1, v0]
+    return iu, iv
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_integral_box_is_the_previous_integral_bitwise_and_the_window_sum(seed):
+    rng = np.random.default_rng(seed)
+    h, w = 57, 83
+    roi = (0, h, 0, w) if seed == 0 else (int(rng.integers(0, 10)), h - int(rng.integers(0, 10)),
+                                          int(rng.integers(0, 12)), w - int(rng.integers(0, 12)))
+    v0, v1, u0, u1 = roi
+    I, stack = _random_integral(rng, 4, h, w, roi)
+    S = _reference_integral(stack)
+    for _ in range(6):  # windows read in random orders and extents: rows summed lazily
+        r = int(rng.choice([0, 1, 2, 4, 8, 16, 32, 64]))
+        # pixels whose clipped windows stay inside the region (the region holds every window)
+        lo_u, hi_u = (u0 + r if u0 > 0 else 0), (u1 - r - 1 if u1 < w else w - 1)
+        lo_v, hi_v = (v0 + r if v0 > 0 else 0), (v1 - r - 1 if v1 < h else h - 1)
+        if hi_u < lo_u or hi_v < lo_v:
+            continue
+        iu = rng.integers(lo_u, hi_u + 1, size=(5, 3))
+        iv = rng.integers(lo_v, hi_v + 1, size=(5, 3))
+        got, cnt = I.box(iu, iv, r)
+        assert got.shape == (4, 5, 3) and got.flags.c_contiguous
+        a0, a1 = np.clip(iv - r, 0, h) - v0, np.clip(iv + r + 1, 0, h) - v0
+        b0, b1 = np.clip(iu - r, 0, w) - u0, np.clip(iu + r + 1, 0, w) - u0
+        ref = S[:, a1, b1] - S[:, a0, b1] - S[:, a1, b0] + S[:, a0, b0]
+        np.testing.assert_array_equal(got, ref)  # bit for bit
+        np.testing.assert_array_equal(cnt, (a1 - a0) * (b1 - b0))
+        brute = np.array([[[stack[k, a0[i, j]:a1[i, j], b0[i, j]:b1[i, j]].sum()
+                            for j in range(3)] for i in range(5)] for k in range(4)])
+        np.testing.assert_allclose(got, brute, rtol=1e-9, atol=1e-9 * np.abs(stack).max() * stack[0].size)
+        one, _ = I.box(iu, iv, r, 2)
+        np.testing.assert_array_equal(one, ref[2])
+
+
+def test_integral_int_channels_count_exactly():
+    rng = np.random.default_rng(7)
+    h, w = 40, 50
+    I, stack = _random_integral(rng, 2, h, w, (0, h, 0, w), dtype=np.int32)
+    iu, iv = _windows(rng, h, w, (0, h, 0, w), 30)
+    for r in (0, 3, 9, 30):
+        got, cnt = I.box(iu, iv, r)
+        for i in range(len(iu)):
+            a0, a1 = max(iv[i] - r, 0), min(iv[i] + r + 1, h)
+            b0, b1 = max(iu[i] - r, 0), min(iu[i] + r + 1, w)
+            assert got[0, i] == stack[0, a0:a1, b0:b1].sum()
+            assert got[1, i] == stack[1, a0:a1, b0:b1].sum()
+            assert cnt[i] == (a1 - a0) * (b1 - b0)
+
+
+def test_depth_preparation_equals_brute_force_window_sums_with_nan_depth():
+    from graspforge.stages.scene.descriptors import _Depth, _edges
+
+    rng = np.random.default_rng(3)
+    h, w = 60, 80
+    K = intrinsics((h, w))
+    depth = (0.6 + 0.002 * rng.random((h, w))).astype(np.float32)
+    depth[30:, 40:] += 0.05  # depth edges
+    depth[10:50, 4:] += 0.03  # an edge between the region's first column and the one left of it
+    depth[rng.random((h, w)) < 0.2] = np.nan
+    depth[:8, :10] = np.nan  # a window without valid pixels at the corner
+    fr = Frame("n", np.zeros((h, w, 3), np.uint8), depth, K, top_down())
+    roi = (0, h, 4, w)  # an offset region; windows clipped at the image borders
+    dep = _Depth(fr, P, roi)
+    d = depth.astype(np.float64)
+    valid = np.isfinite(d)
+    vv, uu = np.mgrid[0:h, 0:w]
+    z = np.where(valid, d, 0.0)
+    pts = np.stack([(uu - K[0, 2]) * z / K[0, 0], (vv - K[1, 2]) * z / K[1, 1], z], -1)
+    X = np.where(valid[..., None], pts - dep.p0, 0.0)
+    inroi = np.zeros((h, w), bool)
+    inroi[roi[0]:roi[1], roi[2]:roi[3]] = True
+    np.testing.assert_allclose(dep.p0, pts[valid & inroi].mean(axis=0), rtol=1e-12)  # the region's
+    X[~inroi] = np.nan  # a window reading outside the region would fail
+    edges = _edges(d, P.edge_threshold_m)
+    iu = np.array([20, 79, 40, 22, 60, 79, 30])
+    iv = np.array([0, 59, 30, 5, 45, 0, 59])
+    for r in (0, 1, 4, 8, 16):
+        sums, cnt = dep.box(iu, iv, r)
+        n, _ = dep.N.box(iu, iv, r, 0)
+        es, _ = dep.E.box(iu, iv, r, 0)
+        for i in range(len(iu)):
+            win = (slice(max(iv[i] - r, 0), min(iv[i] + r + 1, h)),
+                   slice(max(iu[i] - r, 0), min(iu[i] + r + 1, w)))
+            Xw = X[win].reshape(-1, 3)
+            brute = [valid[win].sum(), *Xw.sum(0),
+                     *(Xw[:, a] @ Xw[:, b] for a in range(3) for b in range(a, 3))]
+            np.testing.assert_allclose(sums[:, i], brute, rtol=1e-9, atol=1e-12)
+            assert n[i] == valid[win].sum() and es[i] == edges[win].sum()
+            assert cnt[i] == valid[win].size
+    # hole-filled samples: valid pixels read the depth, holes the nearest window's mean
+    s = dep.sample(iu, iv)
+    assert np.all(np.isfinite(s))
+    ok = valid[iv, iu]
+    np.testing.assert_array_equal(s[ok], d[iv, iu][ok])
+
+
+def test_color_preparation_equals_brute_force_window_means():
+    from graspforge.stages.scene.descriptors import _Color
+
+    rng = np.random.default_rng(4)
+    h, w = 50, 70
+    color = rng.integers(0, 256, size=(h, w, 3)).astype(np.uint8)
+    color[:10, :10] = 0  # black: saturation 0
+    roi = (0, h, 2, w)  # an offset region (its gradient needs the column left of it)
+    col = _Color(color, roi)
+    rgb = color.astype(np.float64) / 255.0
+    luma = rgb @ np.array([0.299, 0.587, 0.114])
+    gy, gx = np.gradient(luma)
+    mx, mn = color.max(axis=2).astype(float), color.min(axis=2).astype(float)
+    sat = np.where(mx > 0, (mx - mn) / np.where(mx > 0, mx, 1.0), 0.0)
+    chans = [rgb[..., 0], rgb[..., 1], rgb[..., 2], luma, luma ** 2, np.hypot(gx, gy), sat]
+    iu = np.array([22, 69, 30, 25, 69])
+    iv = np.array([0, 49, 25, 3, 0])
+    for r in (0, 2, 5, 20):
+        m = col.means(iu, iv, r)
+        for i in range(len(iu)):
+            win = (slice(max(iv[i] - r, 0), min(iv[i] + r + 1, h)),
+                   slice(max(iu[i] - r, 0), min(iu[i] + r + 1, w)))
+            np.testing.assert_allclose(m[:, i], [c[win].mean() for c in chans], rtol=1e-9,
+                                       atol=1e-12)
+
+
+def test_values_do_not_depend_on_the_order_windows_are_read():
+    # the lazily summed rows: a group computed first or last gives the same bits
+    from graspforge.stages.scene.descriptors import _Evaluator
+
+    fr = scene_frame(SHAPE, spheres=[((0.5, 0.0, 0.04), 0.04), ((0.45, 0.06, 0.03), 0.03)],
+                     masks=False)
+    depth = fr.depth.copy()
+    rng = np.random.default_rng(5)
+    us, vs = rng.integers(0, SHAPE[1], 12), rng.integers(0, SHAPE[0], 12)
+    holes = np.random.default_rng(0).random(SHAPE) < 0.1
+    holes[vs, us] = False  # candidate centres keep their depth
+    depth[holes] = np.nan
+    fr2 = Frame("o", fr.color, depth, fr.K, fr.cam_to_base)
+    cand = make_candidates(fr2, us, vs, rng.uniform(0, np.pi, 12), 0.06)
+    ref = compute_descriptors(fr2, cand, params=P).values
+    ev = _Evaluator(fr2, cand, P, FRANKA_PANDA)
+    dep, col = ev.depth(fr2), ev.color(fr2)
+    out = np.zeros_like(ref)
+    for g in "rqgda":
+        ev.evaluate(fr2, g, col=col, dep=dep, out=out)
+    np.testing.assert_array_equal(out.view(np.uint32), ref.view(np.uint32))

@@ -144,3 +144,59 @@ def test_replicas_deterministic(scene):
     a, ta = replicas(fr, cand, seed=11)
     b, tb = replicas(fr, cand, seed=11)
     assert same(a, b) and ta.equals(tb)
+
+
+# -- incremental replicas (issue 17) -----------------------------------------------------------
+@pytest.mark.parametrize("kw", [dict(OFF, photometric=True), dict(OFF, dropout=True),
+                                dict(OFF, hand_eye=True), dict(OFF, photometric=True, hand_eye=True),
+                                {}])
+def test_incremental_replicas_equal_full_recomputation_on_the_perturbed_frame(scene, kw):
+    # compute_replicas recomputes only the groups a draw changes; every replica must equal
+    # compute_descriptors on perturb_frame's frame bit for bit
+    for fr, cand, _ in scene:
+        p = ReplicaParams(n_replicas=3, **kw)
+        vals, _ = compute_replicas(fr, cand, params=p, descriptor_params=DP,
+                                   rng=np.random.default_rng(9))
+        for d in draw_replicas(fr.frame_id, params=p, rng=np.random.default_rng(9)):
+            full = compute_descriptors(perturb_frame(fr, d), cand, params=DP).values
+            assert same(np.ascontiguousarray(vals[:, d.replica]), full), (kw, d.replica)
+
+
+def _perturb_reference(frame, draw):
+    """The perturbation written out pixel by pixel (the previous implementation)."""
+    from graspforge import seeds as seeding
+    from graspforge.stages.scene.replicas import _edge_pixels
+
+    color = frame.color.copy()
+    if draw.brightness != 0.0 or draw.contrast != 0.0:
+        rgb = color.astype(np.float64) / 255.0
+        m = float(np.mean(rgb @ np.array([0.299, 0.587, 0.114])))
+        rgb = (rgb - m) * (1.0 + draw.contrast) + m + draw.brightness
+        color = np.rint(np.clip(rgb, 0.0, 1.0) * 255.0).astype(np.uint8)
+    depth = frame.depth.copy()
+    valid = np.isfinite(depth)
+    n_drop = int(round(draw.dropout_fraction * int(valid.sum())))
+    if draw.dropout_fraction > 0.0 and n_drop:
+        g = seeding.rng(int(draw.dropout_seed))
+        edge = _edge_pixels(depth, draw.edge_threshold_m) & valid
+        e_idx, o_idx = np.flatnonzero(edge), np.flatnonzero(valid & ~edge)
+        n_e = min(int(round(draw.edge_fraction * n_drop)), len(e_idx))
+        n_o = min(n_drop - n_e, len(o_idx))
+        n_e = min(n_drop - n_o, len(e_idx))
+        drop = np.concatenate([g.choice(e_idx, n_e, replace=False), g.choice(o_idx, n_o, replace=False)])
+        depth.reshape(-1)[drop] = np.nan
+    return color, depth
+
+
+def test_perturb_frame_equals_the_pixelwise_formula(scene):
+    from dataclasses import replace
+
+    fr = replace(scene[0][0], color=scene[0][0].color.copy())
+    fr.color[:5, :5] = (0, 255, 128)  # clipped at both ends
+    for d in draw_replicas(fr.frame_id, params=ReplicaParams(n_replicas=6, contrast_max=0.6,
+                                                              brightness_max=0.4),
+                           rng=np.random.default_rng(2)):
+        out = perturb_frame(fr, d)
+        color, depth = _perturb_reference(fr, d)
+        np.testing.assert_array_equal(out.color, color)
+        np.testing.assert_array_equal(out.depth.view(np.uint32), depth.view(np.uint32))

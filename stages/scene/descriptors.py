@@ -2,9 +2,21 @@
 
 The registry (:data:`graspforge.schemas.descriptors.REGISTRY`) names every value, its group,
 physical origin, cost class and unit; :func:`compute_descriptors` returns them in registry
-order. Everything is vectorised over candidates: window statistics come from integral images
-(one stacked cumulative sum per frame), line and footprint samples are gathered with fancy
-indexing; the only Python loops run over radii and (group r) over the objects of the frame.
+order. Everything is vectorised over candidates: window statistics come from integral images,
+line and footprint samples are gathered with fancy indexing.
+
+**Integral images (issue 17).** The integral images hold exactly the values of the previous
+implementation's ``cumsum(cumsum(stack, axis=1), axis=2)`` over the region of interest (the
+same additions in the same order, so every descriptor is bit for bit what it was), but only
+what the windows read is summed (:class:`_Integral`): the sums down the columns are one
+vectorised add per row (channels stored row, channel, column), and the sums along a row (a
+sequential chain, the expensive pass) are taken only for the rows a window corner reads and
+only as far as it reads, in channel blocks (hole filling reads Z alone, group d Z and ZZ, plane
+fits all nine). Integer channels (valid count, depth edges) are exact in any order: they are
+summed in full with numpy's fast integer cumulative sum, the edges only over the centre
+windows. The colour channels stop where group a's last window ends; products through BLAS
+(the luma) keep the region's shape, as their rounding may depend on it. Buffers are reused
+per thread (a fresh 20 MB array pays a page fault per 4 kB).
 
 Data each group reads (so that perturbation replicas act physically, METHODS B4):
 
@@ -61,16 +73,23 @@ Conventions and choices:
   ``neighbor_far_m`` (also the value when there is no other object).
 
 Timing: ``DescriptorResult.seconds[g]`` is the wall time (``time.perf_counter``) group g would
-cost on its own: its own work plus the shared preparations it needs (the candidate geometry and
-regions of interest for every group; the colour integral images for a; the depth integral images
-for d, g, q, r). Shared work is thus counted in every group that needs it;
-:meth:`DescriptorResult.subset_seconds` gives the exact cost of a set of groups, each
-preparation counted once (so it never exceeds the cost of all groups).
+cost on its own: its own work plus the shared preparations it needs (:data:`GROUP_PREPS`: the
+candidate geometry and region of interest for every group; the colour integral images for a;
+the depth integral images for d, g, q, r). Shared work is thus counted in every group that needs
+it; :meth:`DescriptorResult.subset_seconds` gives the exact cost of a set of groups, each
+preparation counted once (so it never exceeds the cost of all groups). Each preparation is
+timed once, in its own interval; it sums the rows of the windows known before any group runs
+(candidate centres at every radius, jaw ends). Rows only a group's own windows read (contact
+normals of q, hole filling in d, q, r) are summed on demand by the first group that reads them
+and counted in that group's own time (groups run in the order a, d, g, q, r).
 """
 from __future__ import annotations
 
+import functools
 import math
+import threading
 import time
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -285,113 +304,367 @@ def _roi(frame: Frame, g: _Geo, p: DescriptorParams, grip: GripperSpec):
 
 
 # -- integral images ---------------------------------------------------------------------------
-def _integrals(stack: np.ndarray) -> np.ndarray:
-    """Zero-padded integral images (N, H+1, W+1), float64, of images (N, H, W)."""
-    n, h, w = stack.shape
-    S = np.zeros((n, h + 1, w + 1), dtype=np.float64)
-    np.cumsum(stack, axis=1, out=S[:, 1:, 1:])
-    np.cumsum(S[:, 1:, 1:], axis=2, out=S[:, 1:, 1:])
-    return S
+_POOL = threading.local()
 
 
-def _box(S: np.ndarray, iu, iv, r: int, roi):
-    """Window sums (N, *shape) of the integral images ``S`` (N, h+1, w+1) of the region
-    ``roi = (v0, u0, H, W)`` (its offset in, and the size of, the full image) around full-image
-    pixels ``(iu, iv)`` (int arrays of one shape) with radius ``r``; also the pixel counts.
-    Windows are clipped to the full image; the region must contain every clipped window."""
-    ov, ou, h, w = roi
-    v0, v1 = np.clip(iv - r, 0, h), np.clip(iv + r + 1, 0, h)
-    u0, u1 = np.clip(iu - r, 0, w), np.clip(iu + r + 1, 0, w)
-    cnt = ((v1 - v0) * (u1 - u0)).astype(np.float64)
-    v0, v1, u0, u1 = v0 - ov, v1 - ov, u0 - ou, u1 - ou
-    sums = S[:, v1, u1] - S[:, v0, u1] - S[:, v1, u0] + S[:, v0, u0]
-    return sums, cnt
+def _buffer(owner, shape, dtype) -> np.ndarray:
+    """An uninitialised array for ``owner``'s lifetime, from a per-thread pool: the integral
+    images are large (tens of MB) and a fresh allocation pays a page fault per 4 kB on first
+    touch; the buffer goes back to the pool when ``owner`` is collected. (Contents are never
+    read before written: no value depends on the pool.)"""
+    free = getattr(_POOL, "free", None)
+    if free is None:
+        free = _POOL.free = []
+    size = int(np.prod(shape))
+    dtype = np.dtype(dtype)
+    fits = [k for k, buf in enumerate(free) if buf.dtype == dtype and buf.size >= size]
+    if fits:  # the smallest that fits
+        flat = free.pop(min(fits, key=lambda k: free[k].size))
+    else:
+        flat = np.empty(size, dtype=dtype)
+    weakref.finalize(owner, _release, flat)
+    return flat[:size].reshape(shape)
+
+
+def _release(flat: np.ndarray) -> None:
+    free = getattr(_POOL, "free", None)
+    if free is None:
+        free = _POOL.free = []
+    if len(free) < _POOL_SIZE and sum(b.nbytes for b in free) + flat.nbytes <= _POOL_BYTES:
+        free.append(flat)
+
+
+#: buffers kept per thread (a frame's colour, depth, count and edge integrals, and a replica's),
+#: at most this many bytes in all (a 640 x 480 frame's are about 35 MB)
+_POOL_SIZE = 8
+_POOL_BYTES = 160 * 2 ** 20
+
+
+class _Integral:
+    """Zero-padded integral images of N channels over a region of the image, EXACTLY the values
+    of ``S = zeros(N, H+1, W+1); S[:, 1:, 1:] = cumsum(cumsum(stack, axis=1), axis=2)`` (the
+    sequential sums of numpy's ``cumsum``: down each column, then along each row), built so that
+    only what the windows read is summed:
+
+    - the channels are stored ``(H+1, N, W+1)`` (row, channel, column), so the column sums are
+      one vectorised add per row (``T[i] += T[i-1]``: the same additions, in the same order, as
+      the cumulative sum down the columns);
+    - the sums along a row (a sequential chain, the expensive pass) are taken only for the rows
+      a window corner reads, as far as it reads, per channel block (:meth:`rows`, on demand;
+      what is summed is kept).
+
+    Windows must lie in the region (clipped to the image). The buffer comes from a per-thread
+    pool (:func:`_buffer`).
+
+    ``roi = (v0, v1, u0, u1)`` is the region, ``shape = (h, w)`` the full image's.
+    """
+
+    def __init__(self, n: int, roi, shape, dtype=np.float64, blocks=None):
+        v0, v1, u0, u1 = roi
+        self.off = (v0, u0)
+        self.shape = shape
+        self.T = _buffer(self, (v1 - v0 + 1, n, u1 - u0 + 1), dtype)
+        self.T[0] = 0
+        self.T[:, :, 0] = 0
+        #: channel blocks summed along the rows independently (a window reading only some
+        #: channels pays for their rows only)
+        self.blocks = tuple(blocks) if blocks is not None else ((0, n),)
+        #: per block and padded row: how many columns (1 …) are already summed along the row
+        self.upto = np.zeros((len(self.blocks), v1 - v0 + 1), dtype=np.int64)
+        self.upto[:, 0] = u1 - u0  # the zero row
+
+    @property
+    def planes(self) -> np.ndarray:
+        """(H, N, W) view the channels are written to (``planes[:, k]`` = channel k)."""
+        return self.T[1:, :, 1:]
+
+    def accumulate(self, rows: bool = False) -> None:
+        """Cumulative sums down the columns (call once, after the channels are written);
+        ``rows``: then along every row too (integer channels: their sums are exact in any
+        order, and numpy's integer cumulative sum is fast)."""
+        T = self.T
+        for i in range(2, T.shape[0]):
+            np.add(T[i - 1], T[i], out=T[i])
+        if rows:
+            body = T[1:, :, 1:]
+            np.add.accumulate(body, axis=-1, out=body)
+            self.upto[:] = T.shape[2] - 1
+
+    def rows(self, rr, cc, blocks=None) -> None:
+        """Make ``T[rr[k], :, :cc[k] + 1]`` complete in the channel ``blocks`` (None: all)."""
+        for b in (range(len(self.blocks)) if blocks is None else blocks):
+            self._rows(rr, cc, b)
+
+    def _rows(self, rr, cc, b: int) -> None:
+        """Make ``T[rr[k], :, :cc[k] + 1]`` complete integral-image values (region
+        coordinates, padded) for channel block ``b``: the sequential sum along each row, taken
+        only as far as a corner reads, and continued exactly from the last sum when a later
+        window reads further."""
+        rr = rr.ravel()
+        cc = cc.ravel()
+        up = self.upto[b]
+        need = up[rr] < cc
+        if not need.any():
+            return
+        rr, cc = rr[need], cc[need]
+        o = np.lexsort((cc, rr))
+        rr, cc = rr[o], cc[o]
+        last = np.ones(len(rr), dtype=bool)
+        last[:-1] = rr[1:] != rr[:-1]
+        rr, cc = rr[last], cc[last]  # unique rows, the furthest column each is read to
+        c0, c1 = self.blocks[b]
+        T = self.T[:, c0:c1]
+        fresh = up[rr] == 0
+        if fresh.any():
+            fr, fc = rr[fresh], cc[fresh]
+            acc = np.add.accumulate
+            for i, c in zip(fr.tolist(), fc.tolist()):  # in place, each as far as it is read
+                seg = T[i, :, 1:c + 1]
+                acc(seg, axis=-1, out=seg)
+            up[fr] = fc
+        # rows summed up to column a continue from T[a]: the cumulative sum of T[a], V[a+1], …
+        # is T[a], T[a] + V[a+1], … (its first element is copied), batched by a
+        cr, cc = rr[~fresh], cc[~fresh]
+        if len(cr):
+            ca = up[cr]
+            for a in np.unique(ca).tolist():
+                sel = ca == a
+                rows, c = cr[sel], int(cc[sel].max())
+                if len(rows) == 1:
+                    seg = T[int(rows[0]), :, a:c + 1]
+                    np.add.accumulate(seg, axis=-1, out=seg)
+                else:
+                    blk = T[rows, :, a:c + 1]
+                    np.add.accumulate(blk, axis=-1, out=blk)
+                    T[rows, :, a + 1:c + 1] = blk[:, :, 1:]
+                up[rows] = c
+
+    def corners(self, iu, iv, r):
+        """Window corners in region coordinates (the windows clipped to the full image) and
+        the windows' pixel counts; ``r`` an int or one radius per pixel."""
+        h, w = self.shape
+        ov, ou = self.off
+        v0, v1 = np.maximum(iv - r, 0), np.minimum(iv + r + 1, h)
+        u0, u1 = np.maximum(iu - r, 0), np.minimum(iu + r + 1, w)
+        cnt = ((v1 - v0) * (u1 - u0)).astype(np.float64)
+        return (v0 - ov, v1 - ov, u0 - ou, u1 - ou), cnt
+
+    def need(self, windows, blocks=None) -> None:
+        """Sum (now, in one pass) what the windows read: ``windows`` = ``[(iu, iv, radii),
+        …]``."""
+        rr, cc = [], []
+        for iu, iv, radii in windows:
+            for r in radii:
+                (v0, v1, _, u1), _ = self.corners(iu, iv, r)
+                rr += [v0.ravel(), v1.ravel()]
+                cc += [u1.ravel(), u1.ravel()]
+        self.rows(np.concatenate(rr), np.concatenate(cc), blocks)
+
+    def box(self, iu, iv, r, ch=slice(None), blocks=None):
+        """Window sums around pixels ``(iu, iv)`` (int arrays of one shape) with radius ``r``
+        (an int or an array of that shape):
+        ``(N', *shape)`` for a channel slice ``ch`` (``(*shape,)`` for an int), float64, C
+        order; and the pixel counts. ``blocks``: the channel blocks ``ch`` lies in (None:
+        all)."""
+        (v0, v1, u0, u1), cnt = self.corners(iu, iv, r)
+        self.rows(np.concatenate([v0.ravel(), v1.ravel()]), np.concatenate([u1.ravel(), u1.ravel()]),
+                  blocks)
+        T = self.T
+        s = T[v1, ch, u1] - T[v0, ch, u1] - T[v1, ch, u0] + T[v0, ch, u0]
+        if s.ndim > v0.ndim:  # channels last after fancy indexing: (…, N') -> (N', …)
+            s = np.ascontiguousarray(np.moveaxis(s, -1, 0))
+        return s.astype(np.float64, copy=False), cnt
 
 
 _LUMA = np.array([0.299, 0.587, 0.114])
 
+#: colour window radii: the group's radii and their doubles (``a_contrast``)
+_COLOR_RADII = tuple(sorted(set(RADII_PX) | {2 * r for r in RADII_PX}))
+
 
 class _Color:
     """Colour integral images: R, G, B, luma², gradient, saturation (the luma's window mean is
-    the same linear combination of the R, G, B means)."""
+    the same linear combination of the R, G, B means).
 
-    def __init__(self, color: np.ndarray, roi):
+    They start at the region's corner (the sums' order) but end where the last window of
+    group a ends (candidate centres at :data:`_COLOR_RADII`, jaw ends at radius 4; the region
+    also holds the other groups' reads), and those windows' rows are summed here. The two luma
+    products (BLAS) run on the whole region, as before: their rounding may depend on the
+    array's length."""
+
+    def __init__(self, color: np.ndarray, roi, g: "_Geo | None" = None):
         full = np.asarray(color)
         H, W = full.shape[:2]
         v0, v1, u0, u1 = roi
-        self.roi = (v0, u0, H, W)
         # the gradient is taken on the region grown by one pixel, so it equals the full image's
         e0, e1, f0, f1 = max(v0 - 1, 0), min(v1 + 1, H), max(u0 - 1, 0), min(u1 + 1, W)
-        ext = np.tensordot(full[e0:e1, f0:f1].astype(np.float64) / 255.0, _LUMA, axes=1)
-        gy, gx = np.gradient(ext) if min(ext.shape) > 1 else (np.zeros_like(ext),) * 2
-        cut = (slice(v0 - e0, v0 - e0 + v1 - v0), slice(u0 - f0, u0 - f0 + u1 - u0))
+        ext = np.tensordot(np.divide(full[e0:e1, f0:f1], 255.0), _LUMA, axes=1)
         c = full[v0:v1, u0:u1]
-        stack = np.empty((6,) + c.shape[:2], dtype=np.float64)
-        np.multiply(np.moveaxis(c, 2, 0), 1.0 / 255.0, out=stack[:3])
-        luma = np.tensordot(_LUMA, stack[:3], axes=1)
-        np.square(luma, out=stack[3])
-        np.hypot(gx[cut], gy[cut], out=stack[4])
+        rgb = np.empty((3,) + c.shape[:2], dtype=np.float64)
+        np.multiply(np.moveaxis(c, 2, 0), 1.0 / 255.0, out=rgb)
+        luma = np.tensordot(_LUMA, rgb, axes=1)
         self.color = full
-        mx = c.max(axis=2).astype(np.float64)
-        mn = c.min(axis=2).astype(np.float64)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            stack[5] = np.where(mx > 0, (mx - mn) / np.where(mx > 0, mx, 1.0), 0.0)
-        self.S = _integrals(stack)
+        # where the windows of group a end
+        if g is not None:
+            r = max(_COLOR_RADII)
+            t1 = min(v1, max(int(g.iv.max()) + r + 1, int(g.jaw_v.max()) + 5))
+            s1 = min(u1, max(int(g.iu.max()) + r + 1, int(g.jaw_u.max()) + 5))
+        else:
+            t1, s1 = v1, u1
+        hh, ww = t1 - v0, s1 - u0
+        et, ft = min(t1 + 1, H) - e0, min(s1 + 1, W) - f0  # the trimmed region grown by one
+        if min(ext.shape) > 1 and min(et, ft) > 1:
+            gy, gx = np.gradient(ext[:et, :ft])  # central differences: local
+        else:
+            gy, gx = np.gradient(ext) if min(ext.shape) > 1 else (np.zeros_like(ext),) * 2
+        cut = (slice(v0 - e0, v0 - e0 + hh), slice(u0 - f0, u0 - f0 + ww))
+        self.I = I = _Integral(6, (v0, t1, u0, s1), (H, W))
+        pl = I.planes
+        pl[:, :3] = rgb[:, :hh, :ww].transpose(1, 0, 2)
+        np.square(luma[:hh, :ww], out=pl[:, 3])
+        np.hypot(gx[cut], gy[cut], out=pl[:, 4])
+        c = c[:hh, :ww]
+        mx = np.maximum(np.maximum(c[..., 0], c[..., 1]), c[..., 2])
+        mn = np.minimum(np.minimum(c[..., 0], c[..., 1]), c[..., 2])
+        sat = pl[:, 5]
+        sat[...] = 0.0
+        np.divide((mx - mn).astype(np.float64), mx.astype(np.float64), out=sat, where=mx > 0)
+        I.accumulate()
+        if g is not None:
+            I.need([(g.iu, g.iv, _COLOR_RADII), (g.jaw_u, g.jaw_v, (4,))])
 
     def means(self, iu, iv, r, rows=slice(None)):
         """Window means of (R, G, B, luma, luma², gradient, saturation)[rows]."""
-        sums, cnt = _box(self.S, iu, iv, r, self.roi)
+        sums, cnt = self.I.box(iu, iv, r)
         m = sums / cnt
         luma = np.tensordot(_LUMA, m[:3], axes=1)
         return np.concatenate([m[:3], luma[None], m[3:]])[rows]
 
 
+def _edges(d: np.ndarray, thr: float) -> np.ndarray:
+    """Depth edges: a step above ``thr`` to the right or lower valid neighbour (both pixels)."""
+    e = np.zeros(d.shape, dtype=bool)
+    with np.errstate(invalid="ignore"):
+        sx = np.abs(d[:, 1:] - d[:, :-1]) > thr
+        sy = np.abs(d[1:, :] - d[:-1, :]) > thr
+    e[:, :-1] |= sx
+    e[:, 1:] |= sx
+    e[:-1, :] |= sy
+    e[1:, :] |= sy
+    return e
+
+
+#: the depth integral's channels: where X, Y, Z and the products (X, Y), … are stored, and the
+#: order :meth:`_Depth.box` returns (count, X, Y, Z, XX, XY, XZ, YY, YZ, ZZ)
+_F_X = (2, 3, 0)
+_F_PRODUCTS = (((0, 0), 4), ((0, 1), 5), ((0, 2), 6), ((1, 1), 7), ((1, 2), 8), ((2, 2), 1))
+_F_ORDER = np.array([2, 3, 0, 4, 5, 6, 7, 8, 1])
+
+
 class _Depth:
     """Depth integral images and hole-filled sampling.
 
-    Integral images of: valid count, then (valid-masked) X, Y, Z, XX, XY, XZ, YY, YZ, ZZ of the
-    back-projected points, centred on the frame's mean valid point ``p0``.
+    Integral images (:class:`_Integral`) over the region of interest of the (valid-masked) Z,
+    ZZ, X, Y, XX, XY, XZ, YY, YZ of the back-projected points, centred on the region's mean
+    valid point ``p0`` (float64, in the channel blocks Z | ZZ | the rest), and of the valid
+    count (int32); the depth-edge indicator's (int32) covers group d's centre windows. The rows
+    the candidate-centre windows read (every radius) are summed here; rows other windows need
+    (contacts, hole filling) are summed on demand by the group that first reads them.
     """
 
-    def __init__(self, frame: Frame, params: DescriptorParams, roi):
-        d = np.asarray(frame.depth, dtype=np.float64)
+    def __init__(self, frame: Frame, params: DescriptorParams, roi, g: "_Geo | None" = None):
+        # the depth as given (float32); read as float64 where used (the same values)
+        self.raw = raw = np.asarray(frame.depth)
         self.K = np.asarray(frame.K, dtype=np.float64)
-        self.depth = d
-        self.valid = np.isfinite(d)
-        h, w = d.shape
+        self.valid = np.isfinite(raw)
+        h, w = raw.shape
         self.h, self.w = h, w
+        self.thr = params.edge_threshold_m
+        self._edges = self._depth = self._mean_depth = None
         v0, v1, u0, u1 = roi
-        self.roi = (v0, u0, h, w)
-        n_all = int(self.valid.sum())
-        self.mean_depth = float(d[self.valid].mean()) if n_all else 1.0
-        vv, uu = np.mgrid[v0:v1, u0:u1]
+        vv, uu = np.arange(v0, v1)[:, None], np.arange(u0, u1)[None, :]
         valid = self.valid[v0:v1, u0:u1]
-        P = backproject(self.K, uu, vv, np.where(valid, d[v0:v1, u0:u1], 0.0))
+        # the back-projection (as candidates.backproject: the same operations, so the same
+        # values), its three planes kept contiguous
+        K = self.K
+        z = np.where(valid, raw[v0:v1, u0:u1].astype(np.float64), 0.0)
+        planes = ((uu - K[0, 2]) * z / K[0, 0], (vv - K[1, 2]) * z / K[1, 1], z)
+        P = np.stack(planes, axis=-1)
         m = valid.astype(np.float64)
         n = float(m.sum())
-        self.p0 = np.einsum("hwk,hw->k", P, m) / n if n else np.array([0.0, 0.0, self.mean_depth])
-        X = P
-        X -= self.p0
-        X *= m[..., None]
-        X0, X1, X2 = X[..., 0], X[..., 1], X[..., 2]
-        self.S = _integrals(np.stack([m, X0, X1, X2, X0 * X0, X0 * X1, X0 * X2, X1 * X1,
-                                      X1 * X2, X2 * X2]))
-        # depth edges: a step above the threshold to the right or lower valid neighbour
-        thr = params.edge_threshold_m
-        e = np.zeros((h, w), dtype=bool)
-        with np.errstate(invalid="ignore"):
-            sx = np.abs(d[:, 1:] - d[:, :-1]) > thr
-            sy = np.abs(d[1:, :] - d[:-1, :]) > thr
-        e[:, :-1] |= sx
-        e[:, 1:] |= sx
-        e[:-1, :] |= sy
-        e[1:, :] |= sy
-        self.edges = e
-        self.edge_S = _integrals(e[None, v0:v1, u0:u1].astype(np.float64))
+        self.p0 = p0 = (np.einsum("hwk,hw->k", P, m) / n if n
+                        else np.array([0.0, 0.0, self.mean_depth]))
+        del P
+        # channels Z, ZZ, X, Y, XX, XY, XZ, YY, YZ in blocks: Z (hole filling), ZZ (with Z:
+        # group d), the rest (plane fits)
+        self.F = F = _Integral(9, roi, (h, w), blocks=((0, 1), (1, 2), (2, 9)))
+        # centred masked coordinates (contiguous arrays: a ufunc whose inputs and output are
+        # interleaved views of one array copies them first), their products, then the sums
+        # down the columns (row i+1 += row i, in order)
+        pl = F.planes
+        X = []
+        for k in range(3):
+            x = np.subtract(planes[k], p0[k])
+            np.multiply(x, m, out=x)
+            pl[:, _F_X[k]] = x
+            X.append(x)
+        for (ia, ib), j in _F_PRODUCTS:
+            np.multiply(X[ia], X[ib], out=pl[:, j])
+        del X
+        F.accumulate()
+        # valid count (every window) and depth edges (group d's centre windows only: counts
+        # are exact whatever the region, so the edges' integral covers just those windows;
+        # edges of a box grown by one pixel equal the full image's)
+        self.N = N = _Integral(1, roi, (h, w), dtype=np.int32)
+        N.planes[:, 0] = valid
+        N.accumulate(rows=True)
+        if g is not None:
+            r = max(RADII_PX)
+            eb = (max(int(g.iv.min()) - r, 0), min(int(g.iv.max()) + r + 1, h),
+                  max(int(g.iu.min()) - r, 0), min(int(g.iu.max()) + r + 1, w))
+        else:
+            eb = roi
+        c0, c1, r0, r1 = eb
+        a0, a1, b0, b1 = max(c0 - 1, 0), min(c1 + 1, h), max(r0 - 1, 0), min(r1 + 1, w)
+        self.E = E = _Integral(1, eb, (h, w), dtype=np.int32)
+        E.planes[:, 0] = _edges(raw[a0:a1, b0:b1].astype(np.float64),
+                                self.thr)[c0 - a0:c1 - a0, r0 - b0:r1 - b0]
+        E.accumulate(rows=True)
+        if g is not None:
+            F.need([(g.iu, g.iv, RADII_PX)])
+
+    @property
+    def depth(self) -> np.ndarray:
+        """The full frame's depth, float64 (converted when first read)."""
+        if self._depth is None:
+            self._depth = np.asarray(self.raw, dtype=np.float64)
+        return self._depth
+
+    @property
+    def mean_depth(self) -> float:
+        """The frame's mean valid depth (1 m without any), computed when first read."""
+        if self._mean_depth is None:
+            valid = self.valid
+            self._mean_depth = (float(self.raw[valid].astype(np.float64).mean())
+                                if int(valid.sum()) else 1.0)
+        return self._mean_depth
+
+    @property
+    def edges(self) -> np.ndarray:
+        """Full-frame depth edges (bool (h, w)), computed when first read."""
+        if self._edges is None:
+            self._edges = _edges(self.depth, self.thr)
+        return self._edges
+
+    def box(self, iu, iv, r: int):
+        """All ten window sums (count, X, Y, Z, XX, XY, XZ, YY, YZ, ZZ) and the pixel counts."""
+        s, cnt = self.F.box(iu, iv, r)
+        n, _ = self.N.box(iu, iv, r, 0)
+        return np.concatenate([n[None], s[_F_ORDER]]), cnt
 
     def sample(self, iu, iv) -> np.ndarray:
         """Hole-filled depth at integer pixels (any shape), m (see the module docstring)."""
-        z = self.depth[iv, iu]
+        z = self.raw[iv, iu].astype(np.float64)
         bad = ~np.isfinite(z)
         if np.any(bad):
             bu, bv = iu[bad], iv[bad]
@@ -400,22 +673,46 @@ class _Depth:
                 todo = np.isnan(fill)
                 if not np.any(todo):
                     break
-                sums, _ = _box(self.S[[0, 3]], bu[todo], bv[todo], r, self.roi)
-                cnt, sz = sums
+                cnt, _ = self.N.box(bu[todo], bv[todo], r, 0)
+                sz, _ = self.F.box(bu[todo], bv[todo], r, 0, blocks=(0,))
                 ok = cnt > 0.5
                 vals = np.where(ok, sz / np.where(ok, cnt, 1.0) + self.p0[2], np.nan)
                 fill[todo] = vals
-            fill[np.isnan(fill)] = self.mean_depth
-            z = z.copy()
+            left = np.isnan(fill)
+            if left.any():
+                fill[left] = self.mean_depth
             z[bad] = fill
         return z
+
+    def samples(self, *pixels) -> list[np.ndarray]:
+        """:meth:`sample` of several pixel sets ``(iu, iv)`` in one pass (each value is the one
+        :meth:`sample` gives)."""
+        shapes = [np.shape(u) for u, _ in pixels]
+        z = self.sample(np.concatenate([np.ravel(u) for u, _ in pixels]),
+                        np.concatenate([np.ravel(v) for _, v in pixels]))
+        out, k = [], 0
+        for sh in shapes:
+            n = int(np.prod(sh))
+            out.append(z[k:k + n].reshape(sh))
+            k += n
+        return out
 
     def points(self, iu, iv) -> np.ndarray:
         """Hole-filled camera-frame surface points (…, 3) at integer pixels."""
         return backproject(self.K, iu, iv, self.sample(iu, iv))
 
-    def plane(self, iu, iv, r: int, min_pts: int):
-        """PCA plane fit of the window points around pixels (iu, iv) (shape (M,)).
+    def planes(self, iu, iv, radii, min_pts: int):
+        """:meth:`plane` at several radii, in one pass (one read of the integral images, one
+        batch of eigen-decompositions; each value is the one :meth:`plane` gives): a list of
+        its results, one per radius."""
+        M, R = len(iu), len(radii)
+        rr = np.repeat(np.asarray(radii, dtype=np.int64), M)
+        res = self.plane(np.tile(iu, R), np.tile(iv, R), rr, min_pts)
+        return [tuple(x[k * M:(k + 1) * M] for x in res) for k in range(R)]
+
+    def plane(self, iu, iv, r, min_pts: int):
+        """PCA plane fit of the window points around pixels (iu, iv) (shape (M,)) of radius
+        ``r`` (an int, or one per pixel).
 
         Returns
         -------
@@ -425,7 +722,7 @@ class _Depth:
         centroid : (M, 3) camera frame, m
         ok : (M,) bool (False: the fallback values of the module docstring)
         """
-        sums, _ = _box(self.S, iu, iv, r, self.roi)
+        sums, _ = self.box(iu, iv, r)
         n = sums[0]
         ok = n >= min_pts
         ns = np.where(ok, n, 1.0)
@@ -483,8 +780,14 @@ def _group_a(col: _Color, g: _Geo) -> dict[str, np.ndarray]:
 
 def _group_d(dep: _Depth, g: _Geo, p: DescriptorParams) -> dict[str, np.ndarray]:
     out = {}
-    zc = dep.sample(g.iu, g.iv)
-    zl = dep.sample(g.line_u, g.line_v)  # (C, S)
+    t = np.linspace(-0.5, 0.5, p.jawline_samples)
+    jaw = (g.c[:, None, None, :]
+           + np.array([-0.5, 0.5])[None, :, None, None] * g.opening[:, None, None, None]
+           * g.x[:, None, None, :]
+           + (t * g.finger_width)[None, None, :, None] * g.y[:, None, None, :])  # (C, 2, J, 3)
+    ju, jv = _pix(dep.K, jaw, dep.h, dep.w)
+    # centre (C,), closing line (C, S) and jaw lines (C, 2, J), sampled in one pass
+    zc, zl, zj = dep.samples((g.iu, g.iv), (g.line_u, g.line_v), (ju, jv))
     rel = zl - zc[:, None]
     j1, j2 = rel[:, 0], rel[:, -1]
     out["d_jaw_jump_min"] = np.minimum(j1, j2)
@@ -497,30 +800,28 @@ def _group_d(dep: _Depth, g: _Geo, p: DescriptorParams) -> dict[str, np.ndarray]
     out["d_line_jump_count"] = (steps > p.line_jump_threshold_m).sum(axis=1).astype(np.float64)
     out["d_line_mean"] = rel.mean(axis=1)
     out["d_line_std"] = rel.std(axis=1)
-    K = dep.K
-    t = np.linspace(-0.5, 0.5, p.jawline_samples)
-    fw = g.finger_width
-    jaw = (g.c[:, None, None, :]
-           + np.array([-0.5, 0.5])[None, :, None, None] * g.opening[:, None, None, None]
-           * g.x[:, None, None, :]
-           + (t * fw)[None, None, :, None] * g.y[:, None, None, :])  # (C, 2, J, 3)
-    ju, jv = _pix(K, jaw, dep.h, dep.w)
-    jrel = dep.sample(ju, jv) - zc[:, None, None]
+    jrel = zj - zc[:, None, None]
     jm = jrel.mean(axis=2)
     out["d_jawline_mean_min"] = jm.min(axis=1)
     out["d_jawline_mean_max"] = jm.max(axis=1)
     out["d_jawline_std_max"] = jrel.std(axis=2).max(axis=1)
     out["d_line_hole_ratio"] = (~dep.valid[g.line_v, g.line_u]).mean(axis=1)
     out["d_center_depth"] = zc
-    for r in RADII_PX:
-        sums, area = _box(dep.S[[0, 3, 9]], g.iu, g.iv, r, dep.roi)
-        n, sz, szz = sums
+    # every radius in one read of each integral image
+    C, R = len(g.iu), len(RADII_PX)
+    iu, iv = np.tile(g.iu, R), np.tile(g.iv, R)
+    rr = np.repeat(np.asarray(RADII_PX, dtype=np.int64), C)
+    n_all, area_all = dep.N.box(iu, iv, rr, 0)
+    es_all, _ = dep.E.box(iu, iv, rr, 0)
+    (sz_all, szz_all), _ = dep.F.box(iu, iv, rr, slice(0, 2), blocks=(0, 1))  # Z, ZZ
+    for k, r in enumerate(RADII_PX):
+        sl = slice(k * C, (k + 1) * C)
+        n, area, es, sz, szz = n_all[sl], area_all[sl], es_all[sl], sz_all[sl], szz_all[sl]
         has = n > 0.5
         ns = np.where(has, n, 1.0)
         mean_c = sz / ns  # centred on p0[2]
         out[f"d_hole_ratio_r{r}"] = 1.0 - n / area
-        es, _ = _box(dep.edge_S, g.iu, g.iv, r, dep.roi)
-        out[f"d_edge_density_r{r}"] = es[0] / area
+        out[f"d_edge_density_r{r}"] = es / area
         out[f"d_depth_std_r{r}"] = np.where(n > 1.5, np.sqrt(np.maximum(szz / ns - mean_c ** 2, 0.0)),
                                             0.0)
         out[f"d_prominence_r{r}"] = np.where(has, mean_c + dep.p0[2] - zc, 0.0)
@@ -531,8 +832,8 @@ def _group_g(dep: _Depth, g: _Geo, p: DescriptorParams) -> dict[str, np.ndarray]
     out = {}
     ps = dep.points(g.iu, g.iv)
     normals = {}
-    for r in RADII_PX:
-        n, res, curv, cen, ok = dep.plane(g.iu, g.iv, r, p.min_plane_points)
+    for r, (n, res, curv, cen, ok) in zip(RADII_PX, dep.planes(g.iu, g.iv, RADII_PX,
+                                                                p.min_plane_points)):
         normals[r] = n
         out[f"g_normal_x_r{r}"], out[f"g_normal_y_r{r}"], out[f"g_normal_z_r{r}"] = n.T
         out[f"g_tilt_r{r}"] = _angle(-np.einsum("ij,ij->i", n, g.a))
@@ -565,8 +866,8 @@ def _group_q(frame: Frame, dep: _Depth, g: _Geo, p: DescriptorParams) -> dict[st
     cu = np.concatenate([g.line_u[rows, i1], g.line_u[rows, i2]])
     cv = np.concatenate([g.line_v[rows, i1], g.line_v[rows, i2]])
     q1, q2 = Q[rows, i1], Q[rows, i2]
-    for r in CONTACT_RADII_PX:
-        n, _, _, _, _ = dep.plane(cu, cv, r, p.min_plane_points)
+    for r, (n, _, _, _, _) in zip(CONTACT_RADII_PX, dep.planes(cu, cv, CONTACT_RADII_PX,
+                                                               p.min_plane_points)):
         n1, n2 = n[:C], n[C:]
         a1 = np.where(f1, _angle(np.abs(np.einsum("ij,ij->i", n1, g.x))), np.pi / 2)
         a2 = np.where(f2, _angle(np.abs(np.einsum("ij,ij->i", n2, g.x))), np.pi / 2)
@@ -614,14 +915,24 @@ def _group_q(frame: Frame, dep: _Depth, g: _Geo, p: DescriptorParams) -> dict[st
     return out
 
 
+@functools.lru_cache(maxsize=8)
+def _grid(gh: int, gw: int, s: int):
+    """Pixel rows and columns of the stride-``s`` grid (read-only, shared)."""
+    vv, uu = np.mgrid[0:gh, 0:gw] * s
+    vv.flags.writeable = uu.flags.writeable = False
+    return vv, uu
+
+
 def _labels(frame: Frame, dep: _Depth, p: DescriptorParams, R, t, tz):
     """Object labels on the stride grid (see the module docstring), their base-frame points."""
     s = p.segment_stride_px
-    d = dep.depth[::s, ::s]
+    d = dep.raw[::s, ::s].astype(np.float64)
     gh, gw = d.shape
-    vv, uu = np.mgrid[0:gh, 0:gw] * s
+    vv, uu = _grid(gh, gw, s)
     valid = np.isfinite(d)
-    P = backproject(dep.K, uu, vv, np.where(valid, d, 0.0)) @ R.T + t
+    P = backproject(dep.K, uu, vv, np.where(valid, d, 0.0)) @ R.T
+    for k in range(3):  # + t, a column at a time (the same additions, faster than broadcasting)
+        np.add(P[..., k], t[k], out=P[..., k])
     if frame.masks is not None:
         lab = np.where(valid, np.asarray(frame.masks)[::s, ::s], 0).astype(np.int64)
     else:
@@ -659,17 +970,20 @@ def _group_r(frame: Frame, dep: _Depth, g: _Geo, p: DescriptorParams,
           + (oy * grip.palm_size_m[1])[None, :, None] * g.y[:, None, :])  # (C, 15, 3)
     rz = R[2]
 
-    def clearance(pts):
-        iu, iv = _pix(dep.K, pts, dep.h, dep.w)
-        surf = dep.points(iu, iv)
-        return (pts - surf) @ rz
+    # the surface under the finger and palm grids and at the centres, sampled in one pass
+    fu, fv = _pix(dep.K, fp, dep.h, dep.w)
+    pu, pv = _pix(dep.K, pp, dep.h, dep.w)
+    zf, zp, zs = dep.samples((fu, fv), (pu, pv), (g.iu, g.iv))
 
-    cf = clearance(fp)  # (C, 2, 15)
+    def clearance(pts, iu, iv, z):
+        return (pts - backproject(dep.K, iu, iv, z)) @ rz
+
+    cf = clearance(fp, fu, fv, zf)  # (C, 2, 15)
     per_finger = cf.min(axis=2)
     out["r_clearance_min"] = per_finger.min(axis=1)
     out["r_clearance_max"] = per_finger.max(axis=1)
     out["r_clearance_mean"] = cf.mean(axis=(1, 2))
-    out["r_palm_clearance"] = clearance(pp).min(axis=1)
+    out["r_palm_clearance"] = clearance(pp, pu, pv, zp).min(axis=1)
     # bin walls
     if frame.layout is not None:
         L = frame.layout
@@ -712,14 +1026,16 @@ def _group_r(frame: Frame, dep: _Depth, g: _Geo, p: DescriptorParams,
     dfg = np.full(C, far)
     flat_lab = lab.ravel()
     flat_xy = P[..., :2].reshape(-1, 2)
-    order = np.argsort(flat_lab, kind="stable")
+    fg = np.flatnonzero(flat_lab > 0)  # each object's points in pixel order
+    order = fg[np.argsort(flat_lab[fg], kind="stable")]
     ids, starts = np.unique(flat_lab[order], return_index=True)
     ends = np.append(starts[1:], len(order))
     qpts = np.concatenate([cb[:, :2], fb[:, 0, :2], fb[:, 1, :2]])
     for k, s0, s1 in zip(ids, starts, ends):
         if k <= 0:
             continue
-        tree = cKDTree(flat_xy[order[s0:s1]])
+        # an unbalanced tree builds faster; the nearest distance (an exact search) is the same
+        tree = cKDTree(flat_xy[order[s0:s1]], balanced_tree=False, compact_nodes=False)
         dist, _ = tree.query(qpts, distance_upper_bound=far)
         dist = np.minimum(dist, far)
         other = own != k
@@ -733,7 +1049,7 @@ def _group_r(frame: Frame, dep: _Depth, g: _Geo, p: DescriptorParams,
     out["r_workspace_margin_xy"] = m[:, :2].min(axis=1)
     out["r_workspace_margin_z"] = m[:, 2]
     out["r_center_height"] = cb[:, 2] - tz
-    ps = dep.points(g.iu, g.iv)
+    ps = backproject(dep.K, g.iu, g.iv, zs)
     out["r_surface_height"] = ps @ rz + t[2] - tz
     out["r_tip_height"] = tipb[:, 2] - tz
     out["r_reach"] = np.linalg.norm(cb, axis=1)
@@ -742,6 +1058,76 @@ def _group_r(frame: Frame, dep: _Depth, g: _Geo, p: DescriptorParams,
 
 
 # -- public ------------------------------------------------------------------------------------
+#: registry column indices of each group
+_GROUP_COLS = {g: np.array([j for j, d in enumerate(REGISTRY) if d.group == g], dtype=np.int64)
+               for g in GROUPS}
+
+
+class _Evaluator:
+    """The candidates of one frame, ready to be evaluated on that frame or on perturbed copies
+    of it (same pixels, same camera-frame geometry; METHODS B4): the candidate geometry and the
+    region of interest are computed once (the ``geometry`` preparation).
+
+    :meth:`evaluate` computes the requested groups on a frame's colour / depth /
+    ``cam_to_base`` (each group reads only what the module docstring says), with the shared
+    preparations passed in (reused) or built (and returned)."""
+
+    def __init__(self, frame: Frame, candidates: pa.Table, params: DescriptorParams,
+                 gripper: GripperSpec):
+        t0 = time.perf_counter()
+        self.geo = _geometry(frame, candidates, params, gripper)
+        self.roi = _roi(frame, self.geo, params, gripper)
+        self.geometry_seconds = time.perf_counter() - t0
+        self.params, self.gripper = params, gripper
+        self.C = candidates.num_rows
+
+    def color(self, frame: Frame) -> "_Color":
+        return _Color(frame.color, self.roi, self.geo)
+
+    def depth(self, frame: Frame) -> "_Depth":
+        return _Depth(frame, self.params, self.roi, self.geo)
+
+    def evaluate(self, frame: Frame, groups=GROUPS, *, col=None, dep=None, out=None):
+        """Values of ``groups`` on ``frame``, written into ``out`` (float32 (C, D), registry
+        order; the other groups' columns are left as they are).
+
+        Returns ``(out, own_seconds, prep_seconds, col, dep)``; a preparation built here is
+        timed in ``prep_seconds`` (``color`` / ``depth``), a reused one is not."""
+        clock = time.perf_counter
+        geo, p = self.geo, self.params
+        prep, own = {}, {}
+        if "a" in groups and col is None:
+            t0 = clock()
+            col = self.color(frame)
+            prep["color"] = clock() - t0
+        if any(g in groups for g in "dgqr") and dep is None:
+            t0 = clock()
+            dep = self.depth(frame)
+            prep["depth"] = clock() - t0
+        fns = {"a": lambda: _group_a(col, geo),
+               "d": lambda: _group_d(dep, geo, p),
+               "g": lambda: _group_g(dep, geo, p),
+               "q": lambda: _group_q(frame, dep, geo, p),
+               "r": lambda: _group_r(frame, dep, geo, p, self.gripper)}
+        if out is None:
+            out = np.zeros((self.C, len(REGISTRY)), dtype=np.float32)
+        for name in GROUPS:
+            if name not in groups:
+                continue
+            t0 = clock()
+            vals = fns[name]()
+            own[name] = clock() - t0
+            cols = _GROUP_COLS[name]
+            if len(vals) != len(cols):
+                raise AssertionError(f"group {name}: computed {len(vals)} descriptors, the "
+                                     f"registry has {len(cols)}")
+            block = np.empty((self.C, len(cols)), dtype=np.float64)
+            for k, j in enumerate(cols):
+                block[:, k] = vals[REGISTRY[j].name]
+            out[:, cols] = np.where(np.isfinite(block), block, 0.0).astype(np.float32)
+        return out, own, prep, col, dep
+
+
 def compute_descriptors(frame: Frame, candidates: pa.Table, *, params: DescriptorParams,
                         gripper: GripperSpec = FRANKA_PANDA) -> DescriptorResult:
     """The 126 descriptors of a frame's candidates (see the module docstring).
@@ -766,32 +1152,9 @@ def compute_descriptors(frame: Frame, candidates: pa.Table, *, params: Descripto
         z = {g: 0.0 for g in GROUPS}
         return DescriptorResult(np.zeros((0, D), dtype=np.float32), dict(z), dict(z),
                                 {"geometry": 0.0, "color": 0.0, "depth": 0.0})
-    clock = time.perf_counter
-    t0 = clock()
-    geo = _geometry(frame, candidates, params, gripper)
-    roi = _roi(frame, geo, params, gripper)
-    prep, own = {"geometry": clock() - t0}, {}
-    t0 = clock()
-    col = _Color(frame.color, roi)
-    prep["color"] = clock() - t0
-    t0 = clock()
-    dep = _Depth(frame, params, roi)
-    prep["depth"] = clock() - t0
-    vals: dict[str, np.ndarray] = {}
-    for name, fn in (("a", lambda: _group_a(col, geo)),
-                     ("d", lambda: _group_d(dep, geo, params)),
-                     ("g", lambda: _group_g(dep, geo, params)),
-                     ("q", lambda: _group_q(frame, dep, geo, params)),
-                     ("r", lambda: _group_r(frame, dep, geo, params, gripper))):
-        t0 = clock()
-        vals.update(fn())
-        own[name] = clock() - t0
-    if len(vals) != D:
-        raise AssertionError(f"computed {len(vals)} descriptors, the registry has {D}")
-    values = np.empty((C, D), dtype=np.float64)
-    for j, d in enumerate(REGISTRY):
-        values[:, j] = vals[d.name]
-    values = np.where(np.isfinite(values), values, 0.0).astype(np.float32)
+    ev = _Evaluator(frame, candidates, params, gripper)
+    values, own, prep, _, _ = ev.evaluate(frame)
+    prep = {"geometry": ev.geometry_seconds, "color": prep["color"], "depth": prep["depth"]}
     seconds = {g: own[g] + sum(prep[p] for p in GROUP_PREPS[g]) for g in GROUPS}
     return DescriptorResult(values, seconds, own, prep)
 

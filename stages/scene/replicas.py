@@ -22,9 +22,16 @@ its identity value), so turning one family off does not change the draws of the 
 Replica ``b``'s dropout pixels come from its own ``dropout_seed`` (drawn from ``rng``).
 
 The candidates stay fixed (same pixels, same camera-frame geometry); :func:`compute_replicas`
-recomputes every descriptor on each perturbed frame. Since groups d, g, q read only depth and
+recomputes the descriptors on each perturbed frame. Since groups d, g, q read only depth and
 group a only colour (see :mod:`graspforge.stages.scene.descriptors`), photometric replicas change
-only a, dropout changes only the depth groups, and hand-eye offsets change only r.
+only a, dropout changes only the depth groups (d, g, q, r), and hand-eye offsets change only r.
+So a replica recomputes exactly those groups (on its perturbed data, r on the unperturbed depth
+preparation when only ``cam_to_base`` moved) and keeps the unperturbed values of the others;
+the candidate geometry and region are computed once per frame, and so are what every replica's
+perturbation shares (the frame's mean luma; the valid and edge pixels the dropout draws from).
+The photometric map acts on each 8-bit level alone and is applied as a 256-entry table built
+with the same arithmetic. Every value equals :func:`~graspforge.stages.scene.descriptors.
+compute_descriptors` on :func:`perturb_frame`'s frame bit for bit (tests/test_replicas.py).
 """
 from __future__ import annotations
 
@@ -36,11 +43,11 @@ import pyarrow as pa
 
 from graspforge import seeds as seeding
 from graspforge.schemas import REPLICA_PARAMS
-from graspforge.schemas.descriptors import REGISTRY
+from graspforge.schemas.descriptors import GROUPS, REGISTRY
 
 from graspforge.stages.common.geometry import rodrigues
 from graspforge.stages.common.tables import table, vec3
-from graspforge.stages.scene.descriptors import DescriptorParams, compute_descriptors
+from graspforge.stages.scene.descriptors import DescriptorParams, _Evaluator
 from graspforge.stages.scene.rgbd import Frame
 from graspforge.stages.common.gripper import FRANKA_PANDA, GripperSpec
 
@@ -196,6 +203,93 @@ def _edge_pixels(depth: np.ndarray, thr: float) -> np.ndarray:
     return e
 
 
+_LUMA = np.array([0.299, 0.587, 0.114])
+
+
+class _Perturber:
+    """The three perturbations of one frame, with what every replica shares computed once:
+    the frame's mean luma (photometric) and the valid / edge pixel indices (dropout).
+
+    The photometric map acts on each colour value alone, so it is applied as a 256-entry
+    table built with exactly the arithmetic of the module docstring (same values, bit for
+    bit, as applying it to every pixel)."""
+
+    def __init__(self, frame: Frame):
+        self.frame = frame
+        self._mean_luma = None
+        self._pixels: dict[float, tuple] = {}
+
+    @property
+    def mean_luma(self) -> float:
+        if self._mean_luma is None:
+            rgb = self.frame.color.astype(np.float64) / 255.0
+            self._mean_luma = float(np.mean(rgb @ _LUMA))
+        return self._mean_luma
+
+    @staticmethod
+    def photometric(draw: ReplicaDraw) -> bool:
+        return draw.brightness != 0.0 or draw.contrast != 0.0
+
+    @staticmethod
+    def hand_eye(draw: ReplicaDraw) -> bool:
+        return bool(any(draw.offset_t) or any(draw.offset_r))
+
+    def color(self, draw: ReplicaDraw) -> np.ndarray:
+        """The perturbed colour (a new array)."""
+        color = self.frame.color
+        if not self.photometric(draw):
+            return color.copy()
+        m = self.mean_luma
+        if color.dtype != np.uint8:  # not 8-bit levels: pixel by pixel
+            rgb = (color.astype(np.float64) / 255.0 - m) * (1.0 + draw.contrast) + m + draw.brightness
+            return np.rint(np.clip(rgb, 0.0, 1.0) * 255.0).astype(np.uint8)
+        levels = np.arange(256, dtype=np.float64) / 255.0
+        levels = (levels - m) * (1.0 + draw.contrast) + m + draw.brightness
+        lut = np.rint(np.clip(levels, 0.0, 1.0) * 255.0).astype(np.uint8)
+        return np.take(lut, color)
+
+    def dropped(self, draw: ReplicaDraw) -> np.ndarray | None:
+        """Flat indices of the depth pixels the draw invalidates (None: none)."""
+        if not draw.dropout_fraction > 0.0:
+            return None
+        thr = float(draw.edge_threshold_m)
+        if thr not in self._pixels:
+            depth = self.frame.depth
+            valid = np.isfinite(depth)
+            edge = _edge_pixels(depth, thr) & valid
+            self._pixels[thr] = (int(valid.sum()), np.flatnonzero(edge),
+                                 np.flatnonzero(valid & ~edge))
+        n_valid, e_idx, o_idx = self._pixels[thr]
+        n_drop = int(round(draw.dropout_fraction * n_valid))
+        if not n_drop:
+            return None
+        g = seeding.rng(int(draw.dropout_seed))
+        n_e = min(int(round(draw.edge_fraction * n_drop)), len(e_idx))
+        n_o = min(n_drop - n_e, len(o_idx))
+        n_e = min(n_drop - n_o, len(e_idx))
+        return np.concatenate([g.choice(e_idx, n_e, replace=False),
+                               g.choice(o_idx, n_o, replace=False)])
+
+    def depth(self, draw: ReplicaDraw, drop=None) -> np.ndarray:
+        """The perturbed depth (a new array)."""
+        depth = self.frame.depth.copy()
+        if drop is None:
+            drop = self.dropped(draw)
+        if drop is not None:
+            depth.reshape(-1)[drop] = np.nan
+        return depth
+
+    def cam_to_base(self, draw: ReplicaDraw) -> np.ndarray:
+        T = self.frame.cam_to_base.copy()
+        if self.hand_eye(draw):
+            D = np.eye(4)
+            D[:3, :3] = rodrigues(np.asarray(draw.offset_r, dtype=np.float64)[None, :],
+                                  np.eye(3)).T
+            D[:3, 3] = draw.offset_t
+            T = D @ np.asarray(self.frame.cam_to_base, dtype=np.float64)
+        return T
+
+
 def perturb_frame(frame: Frame, draw: ReplicaDraw) -> Frame:
     """A perturbed copy of ``frame`` (the input is not modified).
 
@@ -211,36 +305,9 @@ def perturb_frame(frame: Frame, draw: ReplicaDraw) -> Frame:
         the module docstring says. A family at its identity value leaves its array an exact
         copy.
     """
-    color = frame.color.copy()
-    if draw.brightness != 0.0 or draw.contrast != 0.0:
-        rgb = color.astype(np.float64) / 255.0
-        m = float(np.mean(rgb @ np.array([0.299, 0.587, 0.114])))
-        rgb = (rgb - m) * (1.0 + draw.contrast) + m + draw.brightness
-        color = np.rint(np.clip(rgb, 0.0, 1.0) * 255.0).astype(np.uint8)
-    depth = frame.depth.copy()
-    if draw.dropout_fraction > 0.0:
-        valid = np.isfinite(depth)
-        n_valid = int(valid.sum())
-        n_drop = int(round(draw.dropout_fraction * n_valid))
-        if n_drop:
-            g = seeding.rng(int(draw.dropout_seed))
-            edge = _edge_pixels(depth, draw.edge_threshold_m) & valid
-            e_idx = np.flatnonzero(edge)
-            o_idx = np.flatnonzero(valid & ~edge)
-            n_e = min(int(round(draw.edge_fraction * n_drop)), len(e_idx))
-            n_o = min(n_drop - n_e, len(o_idx))
-            n_e = min(n_drop - n_o, len(e_idx))
-            drop = np.concatenate([g.choice(e_idx, n_e, replace=False),
-                                   g.choice(o_idx, n_o, replace=False)])
-            depth.reshape(-1)[drop] = np.nan
-    T = frame.cam_to_base.copy()
-    if any(draw.offset_t) or any(draw.offset_r):
-        D = np.eye(4)
-        D[:3, :3] = rodrigues(np.asarray(draw.offset_r, dtype=np.float64)[None, :],
-                              np.eye(3)).T
-        D[:3, 3] = draw.offset_t
-        T = D @ np.asarray(frame.cam_to_base, dtype=np.float64)
-    return replace(frame, color=color, depth=depth, cam_to_base=T, objects=list(frame.objects))
+    pt = _Perturber(frame)
+    return replace(frame, color=pt.color(draw), depth=pt.depth(draw),
+                   cam_to_base=pt.cam_to_base(draw), objects=list(frame.objects))
 
 
 def replica_table(draws: list[ReplicaDraw]) -> pa.Table:
@@ -283,11 +350,48 @@ def compute_replicas(frame: Frame, candidates: pa.Table, *, params: ReplicaParam
     draws = draw_replicas(frame.frame_id, params=params, rng=rng)
     C, B, D = candidates.num_rows, len(draws), len(REGISTRY)
     values = np.empty((C, B, D), dtype=np.float32)
-    for d in draws:
-        res = compute_descriptors(perturb_frame(frame, d), candidates, params=descriptor_params,
-                                  gripper=gripper)
-        values[:, d.replica] = res.values
+    if C == 0:
+        return values, replica_table(draws)
+    for b, row in zip([d.replica for d in draws], _replica_values(frame, candidates, draws,
+                                                                  descriptor_params, gripper)):
+        values[:, b] = row
     return values, replica_table(draws)
+
+
+def _replica_values(frame: Frame, candidates: pa.Table, draws, descriptor_params, gripper):
+    """Descriptors of each draw's perturbed frame, recomputing only what the draw changes.
+
+    The candidate geometry and region are computed once; each group's value depends only on
+    the data it reads (METHODS B3), so a replica starts from the unperturbed values and
+    recomputes group a when its colour changes, d, g, q, r when its depth loses pixels, and r
+    when its ``cam_to_base`` moves (r on the unperturbed depth preparation when the depth is
+    unchanged). The result equals :func:`compute_descriptors` on :func:`perturb_frame`'s frame
+    bit for bit (tests/test_replicas.py)."""
+    ev = _Evaluator(frame, candidates, descriptor_params, gripper)
+    pt = _Perturber(frame)
+    plans = []
+    for d in draws:
+        photometric, drop, hand_eye = pt.photometric(d), pt.dropped(d), pt.hand_eye(d)
+        groups = ("a" if photometric else "") + ("dgqr" if drop is not None else "") + \
+            ("r" if hand_eye and drop is None else "")
+        plans.append((d, photometric, drop, hand_eye, groups))
+    # the unperturbed values of the groups some replica keeps, and the unperturbed depth
+    # preparation when some replica recomputes r on the unchanged depth
+    keep = "".join(g for g in GROUPS if any(g not in pl[4] for pl in plans))
+    nominal_dep = ev.depth(frame) if any(pl[2] is None and pl[3] for pl in plans) else None
+    nominal = ev.evaluate(frame, keep, dep=nominal_dep)[0] if keep else \
+        np.zeros((ev.C, len(REGISTRY)), dtype=np.float32)
+    for d, photometric, drop, hand_eye, groups in plans:
+        if not groups:
+            yield nominal
+            continue
+        fr = replace(frame,
+                     color=pt.color(d) if photometric else frame.color,
+                     depth=pt.depth(d, drop) if drop is not None else frame.depth,
+                     cam_to_base=pt.cam_to_base(d) if hand_eye else frame.cam_to_base)
+        out, _, _, _, _ = ev.evaluate(fr, groups, out=nominal.copy(),
+                                      dep=None if drop is not None else nominal_dep)
+        yield out
 
 
 # -- the stage ---------------------------------------------------------------------------------
