@@ -7,7 +7,8 @@ frames per second and the per-stage unit times. ``--half procedural``: the 1000 
 shapes of ``../shared/data/meshes/procedural`` (use ``--grasps 20``) through the mesh half;
 prints labelled patch pairs and robustness rows per second and per core. All print, per
 worker count, the wall time, its plan / cluster start / compute (cluster up to the last task) /
-commit parts, peak resident memory per worker, and the 2-worker speed-up (ratios of the
+commit parts (the commit with the time it waited for the Parquet parts and array versions the
+workers write), peak resident memory per worker, and the 2-worker speed-up (ratios of the
 compute and wall times measured in this process).
 
     python bench/bench_end_to_end.py [--half mesh|scenes|procedural] [--grasps 200] [--scenes 24] [--repeats 1]
@@ -78,7 +79,7 @@ def main() -> int:
         results, walls = {}, {}
         for workers in (1, 2):
             compute, wall, rows, mem = [], [], 0, []
-            commits, plans, ups = [], [], []
+            commits, plans, ups, waits = [], [], [], []
             for r in range(args.repeats):
                 store = tmp / f"store-{workers}-{r}"
                 res = run_pipeline(cat, store, RunOptions(workers=workers, progress=False, dashboard=False,
@@ -92,6 +93,8 @@ def main() -> int:
                 mem = m["cluster"].get("peak_rss_mib", [])
                 n_obj = m["outputs"]["objects"]["rows"]
                 commits.append(m["timings"]["commit_s"])
+                # of which waiting for the Parquet parts / array versions the workers write
+                waits.append(m["timings"].get("commit_wait_s", 0.0))
                 plans.append(m["timings"]["plan_s"])
                 ups.append(m["timings"]["execute_s"] - m["timings"]["compute_s"])
                 n_q = len(m["quarantine"])
@@ -99,13 +102,13 @@ def main() -> int:
             results[workers] = statistics.median(compute)
             walls[workers] = statistics.median(wall)
             c = results[workers]
-            commit, plan_s, up = (statistics.median(x) for x in (commits, plans, ups))
+            commit, plan_s, up, wait = (statistics.median(x) for x in (commits, plans, ups, waits))
             what = "frames (rendered scenes)" if scene_half else "labelled patch pairs"
             nd = 2 if scene_half else 0
             print(f"workers={workers}: {n_obj} objects ({n_q} quarantined), {rows} {what}"
                   + ("" if scene_half else f", {rob} robustness rows") + "; "
                   f"wall {walls[workers]:.1f} s (plan {plan_s:.1f}, cluster start {up:.1f}, "
-                  f"compute {c:.1f}, commit {commit:.1f}) "
+                  f"compute {c:.1f}, commit {commit:.2f} of which {wait:.2f} waiting for the workers' parts) "
                   f"-> {rows / c:,.{nd}f} /s ({rows / c / workers:,.{nd}f} /s/core)"
                   + ("" if scene_half else f"; robustness rows {rob / c:,.0f} /s ({rob / c / workers:,.0f} /s/core)")
                   + f"; peak RSS per worker {', '.join(f'{x:.0f}' for x in mem)} MiB", flush=True)

@@ -3,21 +3,30 @@
 Copies the 1000 procedural shapes (``../shared/data/meshes/procedural``) into a temporary
 catalog root (symlinks would resolve outside the root, which the catalog refuses), runs the
 mesh half (``--only patch_pairs``: objects, grasps, robustness, patches, patch_pairs) into a
-fresh store, then changes 10 entries: 4 meshes edited (2 rescaled by 1.05, 2 with their
+fresh store through the command (``graspforge run``, its wall time measured from outside: the
+process start counts), then times, in this process, a fresh commit of those 1000 entries the
+way it was (the driver reads every marker and unit file and encodes one Parquet part per
+dataset) against the commit phase now (the workers' Parquet parts linked) and against the new
+commit with no parts yet (encoded on the driver's threads), checking the bytes are the run's.
+Then it changes 10 entries: 4 meshes edited (2 rescaled by 1.05, 2 with their
 vertices jittered by 0.5 % of their extent), 3 new shapes added (existing ones stretched), 3
 removed. It prints what ``graspforge status`` would say, runs again on the same store and
 prints the full time, the incremental time, the fraction, the units computed per stage (which
 must be exactly the 7 edited or added entries) and a breakdown of where the incremental run's
 time goes (catalog read, plan with its file hashing and marker look-ups, cluster start,
-compute, commit per dataset, manifest). Finally it rebuilds the changed catalog from scratch
+compute, commit, manifest). Then one more round through the command (the target: its wall
+time against the full run's), and one through the command on a cluster kept running between
+runs (``--scheduler``). Finally it rebuilds the changed catalog from scratch
 into a second store and compares every committed dataset file byte for byte (OK / MISMATCH),
 and times, in this process, the commit's read phase per dataset both ways: every unit file
-(the full assembly) against the committed version spliced with the changed units (what the
-runner does when the committed version's record in ``cache/_assembled`` allows it), with the
-Parquet encoding both pay, checking the two give the same bytes. Exit status 1 on any mismatch.
+(the full assembly) against the committed version spliced with the changed units (what an
+array dataset's commit job does when the committed version's record in ``cache/_assembled``
+allows it), with the Parquet encoding both pay, checking the two give the same bytes. Exit
+status 1 on any mismatch.
 
     python bench/bench_incremental.py [--grasps 20] [--workers 2] [--repeats 1] [--keep DIR]
-                                      [--commit-phases 3] [--no-verify]
+                                      [--commit-phases 3] [--fresh-commit 3] [--no-verify]
+                                      [--no-cli] [--report] [--ab]
 
 ``--repeats`` repeats the incremental part (undo the change and redo it needs a fresh store,
 so each repeat edits 10 other entries of the same store and runs again); medians are printed.
@@ -149,6 +158,93 @@ def run(cat: Path, store: Path, workers: int, prof: Profile | None = None):
     return res, time.perf_counter() - t0
 
 
+def run_cli(cat: Path, store: Path, workers: int, report: bool, scheduler: str | None = None) -> tuple[dict, float]:
+    """``graspforge run`` as a user types it (a new process: imports, cluster start and
+    shutdown, the report unless ``--no-report``); its wall time measured from outside, and the
+    manifest it wrote."""
+    import json
+    import subprocess
+
+    cmd = [sys.executable, "-m", "graspforge", "run", "--catalog", str(cat), "--store", str(store),
+           *(["--scheduler", scheduler] if scheduler else ["--workers", str(workers)]),
+           "--quiet", *(["--only", *STAGES]), *([] if report else ["--no-report"])]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
+    cur = json.loads((store / "current.json").read_text())
+    runs = sorted((store / "runs").glob("*/manifest.json"))
+    return json.loads(runs[-1].read_text()) if runs else cur, wall
+
+
+def fresh_commit_ab(src: Path, cat: Path, tmp: Path, repeats: int) -> bool:
+    """The commit of the full run's 1000 entries, in this process, three ways, on copies of its
+    unit cache (hard links) with no dataset version: the commit as it was (every marker and unit
+    file read on the driver, one Parquet part per dataset encoded there); the commit phase of a
+    run now (the Parquet parts, which the workers wrote during the compute, linked into the
+    version folders; only the array dataset, which a worker also assembles during a real run,
+    is built here on the driver's threads); and the same without any part (every part encoded on
+    the driver's threads: a store written before parts existed). Checks the new commit's files
+    are those of the run's own commit, byte for byte."""
+    import subprocess
+
+    from graspforge import schemas
+    from graspforge.hashing import digest
+    from graspforge.pipeline import runner
+    from graspforge.pipeline.catalog import read_catalog
+    from graspforge.pipeline.plan import make_plan
+    from graspforge.pipeline.store import Store
+
+    def copy(dst: Path, parts: bool) -> Path:
+        shutil.rmtree(dst, ignore_errors=True)
+        dst.mkdir(parents=True)
+        subprocess.run(["cp", "-al", str(src / "cache"), str(dst / "cache")], check=True)
+        shutil.rmtree(dst / "cache" / "_assembled", ignore_errors=True)
+        if not parts:
+            shutil.rmtree(dst / "cache" / "_parts", ignore_errors=True)
+        return dst
+
+    def legacy(plan, store):
+        for s in plan.stages:
+            eids = plan.entries_of(s)
+            ms = runner._parallel(lambda e: store.unit_marker(s.name, plan.units[(s.name, e)].key), eids)
+            ok = [(e, plan.units[(s.name, e)].key) for e, m in zip(eids, ms) if m is not None and m["status"] == "ok"]
+            for name in s.outputs:
+                spec = schemas.DATASETS[name]
+                version = digest({"dataset": name, "schema": spec.version, "units": ok})[:20]
+                runner._assemble(store, s.name, spec, version, ok, plan.params[s.name])
+
+    times = defaultdict(list)
+    same = True
+    ref = Store(src).current()["datasets"]
+    catalog = read_catalog(cat)
+    for r in range(repeats):
+        for label, parts, fn in [("before: driver reads every unit, one part per dataset", False, legacy),
+                                 ("now: parts written by the workers, linked", True, None),
+                                 ("now, no parts yet: encoded on the driver's threads", False, None)]:
+            store = Store(copy(tmp / "fresh-commit", parts))
+            plan = make_plan(catalog, store, seed=0, only=STAGES)
+            t0 = time.perf_counter()
+            out = fn(plan, store) if fn else runner._commit_datasets(plan, store)[0]
+            times[label].append(time.perf_counter() - t0)
+            if fn is None and r == 0:
+                for name, info in out.items():
+                    a = {f: store.read_bytes(f"{info['path']}/{f}") for f in info.get("files", [])
+                         if f.endswith(".parquet")}
+                    b = {f: Store(src).read_bytes(f"{ref[name]['path']}/{f}") for f in ref[name].get("files", [])
+                         if f.endswith(".parquet")}
+                    same &= info["path"] == ref[name]["path"] and a == b
+    base = statistics.median(times["before: driver reads every unit, one part per dataset"])
+    print(f"\nfresh commit of the full run's units in this process (medians of {repeats}):")
+    for label, ts in times.items():
+        t = statistics.median(ts)
+        print(f"  {label:<56} {t:6.2f} s  ({base / t:4.1f}x)")
+    print(f"  new commits' files vs the run's own commit: {'identical' if same else 'DIFFERENT'}")
+    shutil.rmtree(tmp / "fresh-commit", ignore_errors=True)
+    return same
+
+
 def status(cat: Path, store: Path) -> tuple[dict, dict]:
     """What ``graspforge status`` prints: units to run per stage and the entry changes."""
     from graspforge.pipeline.catalog import read_catalog
@@ -177,8 +273,10 @@ def breakdown(m: dict, prof: Profile, wall: float) -> list[tuple[str, float]]:
             ("cluster start (+ warm-up)", start),
             ("execute: compute (cluster up -> last task)", t["compute_s"]),
             ("execute: other", t["execute_s"] - t["compute_s"] - start)]
-    rows += [(f"commit: assemble {k}", v) for k, v in assemble.items()]
-    rows += [("commit: markers + quarantine", t["commit_s"] - sum(assemble.values())),
+    rows += [(f"commit: assemble {k} (driver)", v) for k, v in assemble.items()]
+    wait = t.get("commit_wait_s", 0.0)  # the parts / array versions the workers write
+    rows += [("commit: waiting for the workers' parts", wait),
+             ("commit: versions, index, quarantine (driver)", t["commit_s"] - wait - sum(assemble.values())),
              ("dataset stages", t["dataset_stages_s"]),
              ("write manifest + current.json", prof.t.get("write manifest", 0.0)
               + prof.t.get("write current.json", 0.0))]
@@ -268,12 +366,20 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--keep", type=Path, default=None, help="work in this folder and keep it")
-    ap.add_argument("--no-ab", action="store_true",
-                    help="skip the same-process A/B against a full-read commit on a copy of the store")
+    ap.add_argument("--ab", action="store_true",
+                    help="also run each round on a twin store whose array datasets are committed by "
+                         "reading every unit file instead of splicing the committed version")
     ap.add_argument("--commit-phases", type=int, default=3, metavar="REPEATS",
                     help="time the commit's read phase both ways in process (0: skip)")
     ap.add_argument("--no-verify", action="store_true", help="skip the clean rebuild comparison")
+    ap.add_argument("--fresh-commit", type=int, default=3, metavar="REPEATS",
+                    help="time a fresh commit of the full run's units old way vs new way in process (0: skip)")
+    ap.add_argument("--no-cli", action="store_true",
+                    help="run the full run in process, and skip the incremental round through the CLI")
+    ap.add_argument("--report", action="store_true",
+                    help="CLI runs write their HTML report too (default --no-report)")
     args = ap.parse_args()
+    args.no_ab = not args.ab
 
     from tests.helpers import dataset_files
 
@@ -285,12 +391,18 @@ def main() -> int:
         ids = copy_root(root)
         cat = make_procedural_catalog(tmp, args.grasps, root=root)
         store = tmp / "store"
-        res, full_wall = run(cat, store, args.workers)
-        m = res.manifest
+        if args.no_cli:
+            res, full_wall = run(cat, store, args.workers)
+            m = res.manifest
+        else:  # through the command, as a user runs it: the wall time includes the process
+            m, full_wall = run_cli(cat, store, args.workers, args.report)
         full_compute = m["timings"]["compute_s"]
-        print(f"full run: {len(ids)} entries, {m['outputs']['robustness']['rows']} robustness rows, "
+        print(f"full run{'' if args.no_cli else ' (CLI)'}: {len(ids)} entries, "
+              f"{m['outputs']['robustness']['rows']} robustness rows, "
               f"{args.workers} worker(s): wall {full_wall:.1f} s (compute {full_compute:.1f}, "
-              f"commit {m['timings']['commit_s']:.1f}, plan {m['timings']['plan_s']:.1f})", flush=True)
+              f"commit {m['timings']['commit_s']:.2f}, plan {m['timings']['plan_s']:.1f})", flush=True)
+        if args.fresh_commit:
+            ok_all &= fresh_commit_ab(store, cat, tmp, args.fresh_commit)
         twin = tmp / "store-fullcommit"  # the same store, committed the old way each round
         if not args.no_ab:
             shutil.copytree(store, twin, symlinks=True)
@@ -335,6 +447,45 @@ def main() -> int:
             inc_walls.append(wall)
             fractions.append(wall / full_wall)
             ok_all &= st_ok and c_ok
+
+        if not args.no_cli:  # one more round through the command: the process and cluster start count
+            ch = change_one_percent(root, ids, args.repeats)
+            m, wall = run_cli(cat, store, args.workers, args.report)
+            computed = {k: v["computed"] + v["quarantined"] for k, v in m["stages"].items()}
+            c_ok = all(v == len(ch["changed"]) + len(ch["new"]) for v in computed.values())
+            t = m["timings"]
+            print(f"\nround {args.repeats} through the CLI (`graspforge run ... --only {' '.join(STAGES)}`"
+                  f"{'' if args.report else ' --no-report'}): wall {wall:.2f} s = {wall / full_wall:.1%} of the "
+                  f"full CLI run ({full_wall:.1f} s); in the run: plan {t['plan_s']:.2f}, execute {t['execute_s']:.2f} "
+                  f"(compute {t['compute_s']:.2f}), commit {t['commit_s']:.2f}, total {t['total_s']:.2f} s; "
+                  f"process start + exit {wall - t['total_s']:.2f} s; units computed: "
+                  + ", ".join(f"{k} {v}" for k, v in computed.items()) + f"  [{'OK' if c_ok else 'MISMATCH'}]")
+            ok_all &= c_ok
+            if not args.no_ab:  # keep the twin in step for the clean-rebuild comparison
+                with FullCommit():
+                    run(cat, twin, args.workers)
+            # and once more with a cluster that stays up between runs (`--scheduler`, what a
+            # scheduled job can reuse): no cluster start, warm workers
+            from distributed import Client, LocalCluster
+
+            with LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
+                              dashboard_address=None) as lc, Client(lc) as client:
+                from graspforge.pipeline.runner import _warm_up
+
+                client.run(_warm_up)  # as the first run on that cluster did
+                ch = change_one_percent(root, ids, args.repeats + 1)
+                m, wall = run_cli(cat, store, args.workers, args.report, scheduler=lc.scheduler_address)
+            computed = {k: v["computed"] + v["quarantined"] for k, v in m["stages"].items()}
+            c_ok = all(v == len(ch["changed"]) + len(ch["new"]) for v in computed.values())
+            t = m["timings"]
+            print(f"round {args.repeats + 1} through the CLI on a running cluster (`--scheduler`): wall "
+                  f"{wall:.2f} s = {wall / full_wall:.1%} of the full CLI run; in the run: total {t['total_s']:.2f} s "
+                  f"(execute {t['execute_s']:.2f}, commit {t['commit_s']:.2f}); units computed: "
+                  + ", ".join(f"{k} {v}" for k, v in computed.items()) + f"  [{'OK' if c_ok else 'MISMATCH'}]")
+            ok_all &= c_ok
+            if not args.no_ab:
+                with FullCommit():
+                    run(cat, twin, args.workers)
 
         print(f"\nincremental (1 % changed) median wall {statistics.median(inc_walls):.2f} s; "
               f"full {full_wall:.1f} s; fraction {statistics.median(fractions):.1%} "

@@ -10,6 +10,7 @@ operation                  :class:`LocalBackend`           :class:`FsspecBackend
 =========================  ==============================  ===================================
 ``set`` (atomic)           temporary file + ``os.replace``  one PUT per object
 ``set_if_not_exists``      temporary file + ``os.link``     conditional PUT (s3: If-None-Match)
+``copy`` (of a part)       hard link (else a copy)         server-side copy
 folder commit              staging folder renamed into      written in place, then a record
                            place                            ``<key>.complete.json`` beside it
 run lock                   ``flock`` on ``.lock``           ``lock.json``, created if absent
@@ -178,6 +179,13 @@ class StorageBackend(abc.ABC):
     @abc.abstractmethod
     def set_if_not_exists(self, key: str, data: bytes) -> None:
         """Create ``key`` with ``data`` only if it is absent; FileExistsError otherwise."""
+
+    @abc.abstractmethod
+    def copy(self, src: str, dst: str) -> None:
+        """Make ``dst`` a file with the bytes of the file ``src`` without passing them through
+        this process where the backend can (a hard link; a server-side copy). Used to fill a
+        staged dataset version with content-addressed parts, which are never modified, so
+        sharing their storage is safe. FileNotFoundError if ``src`` is missing."""
 
     @abc.abstractmethod
     def delete(self, key: str) -> None:
@@ -356,6 +364,16 @@ class LocalBackend(StorageBackend):
                 f.write(data)
         finally:
             tmp.unlink(missing_ok=True)
+
+    def copy(self, src: str, dst: str) -> None:
+        s, d = self._path(src), self._path(dst)
+        d.parent.mkdir(parents=True, exist_ok=True)
+        try:  # a hard link: no bytes copied (the destination is in a staging folder: no rename needed)
+            os.link(s, d)
+        except FileNotFoundError:
+            raise
+        except OSError:  # no hard links here (another filesystem, FAT, some FUSE mounts)
+            atomic_write_bytes(d, s.read_bytes())
 
     def delete(self, key: str) -> None:
         p = self._path(key)
@@ -568,6 +586,10 @@ class FsspecBackend(StorageBackend):
 
     def set_if_not_exists(self, key: str, data: bytes) -> None:
         self.fs.pipe_file(self._p(key), data, mode="create")
+
+    def copy(self, src: str, dst: str) -> None:
+        # s3fs/gcsfs: a server-side copy (one request, no bytes through this process)
+        self.fs.copy(self._p(src), self._p(dst))
 
     def delete(self, key: str) -> None:
         self._fresh(key)

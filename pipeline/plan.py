@@ -28,7 +28,47 @@ from .registry import resolve, stages as all_stages
 from .store import Store
 
 __all__ = ["Unit", "Plan", "make_plan", "QuarantineRow", "read_user_grasps", "SceneEntry",
-           "scene_entries", "entry_changes", "dataset_stage_status"]
+           "scene_entries", "entry_changes", "dataset_stage_status", "MARKER_INDEX",
+           "read_marker_index", "write_marker_index"]
+
+#: ``cache/<stage>/index.json``: the markers of the units of a stage that the last commit used,
+#: by key, written by the runner after its commit. Planning reads this one file per stage
+#: instead of one marker per unit; a unit it does not list falls back to its own marker file.
+#: A marker never changes once written (a unit's outputs are a pure function of its key), so
+#: an index entry is exactly what the marker file says; the marker file stays the truth.
+MARKER_INDEX = "index.json"
+
+
+def _index_rel(stage: str) -> str:
+    return f"cache/{stage}/{MARKER_INDEX}"
+
+
+def read_marker_index(store: Store, stage: str) -> dict[str, dict[str, Any]]:
+    """The markers ``cache/<stage>/index.json`` lists, by unit key (empty if there is none or
+    it cannot be read: planning then reads the marker files, as before the index existed)."""
+    import json
+
+    try:
+        got = json.loads(store.read_bytes(_index_rel(stage)))
+    except FileNotFoundError:
+        return {}
+    except (OSError, ValueError) as exc:  # unreadable: ignore it (the marker files are the truth)
+        import logging
+
+        logging.getLogger("graspforge").debug("ignoring the marker index of %s: %s", stage, exc)
+        return {}
+    if not isinstance(got, dict) or got.get("format") != 1 or got.get("stage") != stage:
+        return {}
+    return {str(k): m for k, m in (got.get("markers") or {}).items()
+            if isinstance(m, dict) and m.get("key") == k and m.get("stage") == stage}
+
+
+def write_marker_index(store: Store, stage: str, markers: dict[str, dict[str, Any]]) -> None:
+    """Replace the stage's marker index with ``markers`` (key -> marker; one atomic write)."""
+    import json
+
+    body = {"format": 1, "stage": stage, "markers": markers}
+    store.write_bytes(_index_rel(stage), json.dumps(body, sort_keys=True, separators=(",", ":")).encode())
 
 
 @dataclass(frozen=True)
@@ -99,6 +139,11 @@ class Plan:
     gripper: Any = None
     dataset_stages: list[Stage] = field(default_factory=list)
     dataset_params: dict[str, Any] = field(default_factory=dict)
+    #: the marker of every unit found done while planning, by (stage, key): from the stage's
+    #: marker index or the unit's marker file (what the runner would otherwise read again)
+    markers: dict[tuple[str, str], dict[str, Any]] = field(default_factory=dict)
+    #: per stage, the markers its index held (the runner rewrites an index only if it differs)
+    indexed: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
 
     def stage(self, name: str) -> Stage:
         return next(s for s in self.stages if s.name == name)
@@ -212,11 +257,24 @@ def make_plan(catalog: CatalogSpec, store: Store, *, seed: int, only: list[str] 
                 "gripper": gripper if s.uses_gripper else None,
             })
             units[(s.name, eid)] = Unit(s.name, eid, key, upstream, ug, so)
-    missing = {k: u for k, u in units.items() if store.unit_marker(u.stage, u.key) is None}
+    # one index per stage, then one marker file per unit the index does not list (all of them
+    # on a fresh store, only the new ones after a commit)
+    indexed = {s.name: read_marker_index(store, s.name) for s in stages}
+    markers: dict[tuple[str, str], dict[str, Any]] = {}
+    missing: dict[tuple[str, str], Unit] = {}
+    for k, u in units.items():
+        m = indexed[u.stage].get(u.key)
+        if m is None:
+            m = store.unit_marker(u.stage, u.key)
+        if m is None:
+            missing[k] = u
+        else:
+            markers[(u.stage, u.key)] = m
     return Plan(seed=seed, stages=stages, params=params, entries=entries, fingerprints=fingerprints,
                 units=units, missing=missing,
                 grasp_sources={s.name: s for s in catalog.grasp_sources}, quarantine=quarantine,
-                gripper=gripper, dataset_stages=ds, dataset_params=ds_params)
+                gripper=gripper, dataset_stages=ds, dataset_params=ds_params,
+                markers=markers, indexed=indexed)
 
 
 def _entry_fingerprint(e: Any, file_fp: str) -> dict[str, Any]:

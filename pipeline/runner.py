@@ -2,10 +2,14 @@
 
 ``run_pipeline`` is what ``graspforge run`` calls. It plans the units (:mod:`.plan`), submits
 the missing ones as batched tasks, one task per (stage, batch of entries), each depending on
-the same batch of its upstream stages, shows progress per stage, then assembles the committed
-dataset versions from the unit cache and commits them with one atomic write of
-``current.json``. Until that write nothing of the run is visible; a killed run leaves finished
-units in the cache, and the next run computes only the rest.
+the same batch of its upstream stages, shows progress per stage, then commits the dataset
+versions with one atomic write of ``current.json``. The data of the commit is written by
+tasks submitted with the batches (:func:`_commit_jobs`): the Parquet part of each shard of
+entries of a table dataset, as soon as the batches computing its units are done, and each
+array dataset whole once its stage is; the driver only links the parts into version folders
+and writes the small records (:func:`_commit_datasets`). Until ``current.json`` is written
+nothing of the run is visible; a killed run leaves finished units (and parts) in the cache,
+and the next run computes only the rest.
 """
 from __future__ import annotations
 
@@ -23,6 +27,7 @@ from typing import Any, Iterator
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 from graspforge import __version__, schemas
 
@@ -31,7 +36,7 @@ from graspforge.hashing import digest
 from .catalog import read_catalog
 from .dataset_stages import dask_map, run_dataset_stages
 from .execute import run_batch
-from .plan import Plan, QuarantineRow, make_plan, params_record
+from .plan import Plan, QuarantineRow, make_plan, params_record, write_marker_index
 from .registry import stages as declared_stages
 from .store import Store, StoreError
 
@@ -89,7 +94,7 @@ def _names_dataset(assemble):
         try:
             return assemble(*args, **kwargs)
         except OSError as exc:
-            spec = kwargs.get("spec", args[2] if len(args) > 2 else None)
+            spec = kwargs.get("spec") or next((a for a in args if isinstance(a, schemas.DatasetSpec)), None)
             if not getattr(exc, "graspforge_dataset", None):
                 exc.graspforge_dataset = getattr(spec, "name", None)
             raise
@@ -209,8 +214,10 @@ class _Progress:
             b.close()
 
 
-def _execute(plan: Plan, store: Store, client: Any, opts: RunOptions) -> dict[str, list[dict]]:
-    """Submit every missing unit as batched tasks and wait; return summaries per stage.
+def _execute(plan: Plan, store: Store, client: Any,
+             opts: RunOptions) -> tuple[dict[str, list[dict]], dict[str, dict[str, Any]]]:
+    """Submit every missing unit as batched tasks and wait; return summaries per stage and the
+    commit's jobs (:func:`_commit_jobs`, submitted with the batches, not waited for).
 
     Entries of each family (objects; frames) are cut into the same batches for every stage of
     that family, so a task depends on the same batch of its upstream stages; a stage that reads
@@ -227,6 +234,7 @@ def _execute(plan: Plan, store: Store, client: Any, opts: RunOptions) -> dict[st
         batches[fam] = _batches(ids, size)
     futures: dict[tuple[str, int], Any] = {}
     stage_of: dict[Any, str] = {}
+    unit_future: dict[tuple[str, str], Any] = {}  # (stage, entry) -> the batch that computes it
     known = {s.name for s in plan.stages}
     for s in plan.stages:
         # the stage's own params and those of the stages its ParamsOf inputs name
@@ -248,6 +256,11 @@ def _execute(plan: Plan, store: Store, client: Any, opts: RunOptions) -> dict[st
                                 pure=False, retries=2)
             futures[(s.name, b)] = fut
             stage_of[fut.key] = s.name
+            for u in units:
+                unit_future[(s.name, u.entry_id)] = fut
+    # the commit's work (Parquet parts, array datasets) as tasks that start as soon as the
+    # batches they read are done, ahead of queued batches: it overlaps the rest of the compute
+    commit = _commit_jobs(plan, store, _cluster_submit(client, unit_future))
     totals = {s.name: 0 for s in plan.stages}
     for (st, e), u in plan.missing.items():
         if not _known_blocked(store, plan, u):
@@ -262,36 +275,315 @@ def _execute(plan: Plan, store: Store, client: Any, opts: RunOptions) -> dict[st
             bar.update(st, len(rows))
     finally:
         bar.close()
-    return results
+    return results, commit
 
 
 def _known_blocked(store: Store, plan: Plan, unit) -> bool:
     """True if an upstream unit is already stored as quarantined (no task needed)."""
     for st, key in unit.upstream.items():
-        m = store.unit_marker(st, key)
+        if (st, unit.entry_id) in plan.missing:  # no marker when planned: not stored quarantined
+            continue
+        m = plan.markers.get((st, key)) or store.unit_marker(st, key)
         if m is not None and m["status"] != "ok":
             return True
     return False
 
 
-def _commit_datasets(plan: Plan, store: Store) -> tuple[dict[str, dict], list[dict], dict[str, list[str]]]:
-    """Assemble each output dataset from its units (sorted by entry) and the quarantine table.
+#: Parquet parts of a table dataset: runs of consecutive entries (in entry order) cut where an
+#: entry id hashes to 0 mod _SHARD_MEAN (so about _SHARD_MEAN entries per part), and after
+#: _SHARD_MAX entries at most. The cuts depend on the entry ids alone, never on workers or
+#: batches, and adding or removing an entry changes one part (two where it moves a cut).
+_SHARD_MEAN = 32
+_SHARD_MAX = 128
+
+
+def _shards(eids: list[str]) -> list[list[str]]:
+    """Cut sorted entry ids into the content-defined runs of :data:`_SHARD_MEAN` (see above)."""
+    from graspforge.hashing import sha256_hex
+
+    out: list[list[str]] = []
+    for e in eids:
+        if not out or len(out[-1]) >= _SHARD_MAX or int(sha256_hex(e.encode())[:8], 16) % _SHARD_MEAN == 0:
+            out.append([])
+        out[-1].append(e)
+    return out
+
+
+def _version_name(spec: schemas.DatasetSpec, ok: list[tuple[str, str]]) -> str:
+    """A dataset version's name: the hash of its dataset, schema version and units and, for a
+    table, of its layout in parts (the shard rule), so a name always means the same bytes
+    (a version written whole in one part, as before parts, has another name)."""
+    what: dict[str, Any] = {"dataset": spec.name, "schema": spec.version, "units": ok}
+    if spec.format == "parquet":
+        what["layout"] = f"parts/{_SHARD_MEAN}/{_SHARD_MAX}"
+    return digest(what)[:20]
+
+
+def _part_key(name: str, schema_version: str, ok: list[tuple[str, str]]) -> str:
+    """A part is named by what fixes its bytes: the dataset, its schema and its units."""
+    return digest({"part": name, "schema": schema_version, "units": [list(u) for u in ok]})
+
+
+def _is_ok(m: dict | None) -> bool:
+    return m is not None and m.get("status") == "ok"
+
+
+def _owned_by(table: pa.Table, entry_id: str) -> bool:
+    """Are the rows of a slice all the entry's (a check that a part's record is right)?"""
+    col = next((c for c in ("frame_id", "object_id") if c in table.column_names), None)
+    return col is None or all(v == entry_id for v in table.column(col).to_pylist())
+
+
+def _unit_rows_from(store: Store, stage: str, ok: list[tuple[str, str]],
+                    previous: dict[str, tuple[str, int, int]]) -> list[pa.Table]:
+    """The table of each unit of ``ok``: sliced from a committed part where ``previous`` says
+    it lies (each such file read once), else read from its unit file. A unit's rows are a pure
+    function of its key, so both give the same rows (and a part's bytes depend on its rows)."""
+    files: dict[str, pa.Table | None] = {}
+    out = []
+    for eid, key in ok:
+        got = None
+        if key in previous:
+            rel, start, n = previous[key]
+            if rel not in files:
+                try:
+                    files[rel] = pq.ParquetFile(pa.BufferReader(store.read_bytes(rel))).read()
+                except (OSError, pa.ArrowException) as exc:  # gone or unreadable: the unit files
+                    log.debug("not slicing %s: %s", rel, exc)
+                    files[rel] = None
+            t = files[rel]
+            if t is not None and start + n <= t.num_rows and _owned_by(t.slice(start, n), eid):
+                got = t.slice(start, n)
+        out.append(got if got is not None else store.read_unit_table(stage, key))
+    return out
+
+
+def _shard_task(store_root: str, stage: str, outputs: list[tuple[str, str, pa.Schema]],
+                units: list[tuple[str, str]], known: dict[str, dict], *_after: Any,
+                previous: dict[str, dict[str, tuple[str, int, int]]] | None = None) -> dict[str, Any]:
+    """Write the Parquet parts of one shard (a worker task, or a thread when no cluster runs).
+
+    Parameters
+    ----------
+    store_root : str
+    stage : str
+    outputs : list of (dataset, schema version, schema)
+        The stage's table datasets.
+    units : list of (entry_id, key)
+        The shard's units, in entry order.
+    known : dict
+        Markers the driver already has (key -> marker); the others are read here.
+    _after
+        Futures of the batches that compute the shard's units (Dask orders the tasks).
+    previous : dict, optional
+        Per dataset, where unchanged units lie in the committed version's parts
+        (:func:`_previous_parts`): those rows are sliced from there, one read per part
+        instead of one per unit.
+
+    Returns
+    -------
+    dict
+        ``markers``: the markers read here (key -> marker; None: no unit, an upstream was
+        quarantined); ``parts``: dataset -> (part key or None if no unit is ok, rows per ok unit).
+    """
+    store = Store(store_root)
+    read = {k: store.unit_marker(stage, k) for _, k in units if k not in known}
+    markers = {**known, **read}
+    ok = [(e, k) for e, k in units if _is_ok(markers.get(k))]
+    parts = {}
+    for name, version, schema in outputs:
+        key = _part_key(name, version, ok) if ok else None
+        rows = [markers[k].get("rows") for _, k in ok]
+        if key is not None and (any(n is None for n in rows) or not store.has_part(name, key)):
+            tables = _unit_rows_from(store, stage, ok, (previous or {}).get(name, {}))
+            rows = [t.num_rows for t in tables]
+            if not store.has_part(name, key):
+                try:
+                    store.write_part(name, key, tables, schema)
+                except OSError as exc:  # a full disk names the dataset (see _store_errors)
+                    exc.graspforge_dataset = name
+                    raise
+        parts[name] = (key, [int(n) for n in rows])
+    return {"markers": read, "parts": parts}
+
+
+def _arrays_task(store_root: str, stage: str, name: str, params: Any, units: list[tuple[str, str]],
+                 known: dict[str, dict], *_after: Any) -> dict[str, Any]:
+    """Assemble one array (Zarr) dataset version of a stage whole (a worker task, or a thread):
+    ``markers`` read here, ``info`` the version's record (see :func:`_assemble`)."""
+    store = Store(store_root)
+    read = {k: store.unit_marker(stage, k) for _, k in units if k not in known}
+    markers = {**known, **read}
+    ok = [(e, k) for e, k in units if _is_ok(markers.get(k))]
+    spec = schemas.DATASETS[name]
+    version = _version_name(spec, ok)
+    return {"markers": read, "info": _assemble(store, stage, spec, version, ok, params)}
+
+
+class _Done:
+    """A finished job (the future-like result of work that needed no task)."""
+
+    def __init__(self, value):
+        self.value = value
+
+    def result(self):
+        return self.value
+
+
+def _cluster_submit(client: Any, unit_future: dict[tuple[str, str], Any]):
+    """``submit(fn, stage, entries, tag, *args)`` for :func:`_commit_jobs` on the Dask cluster: the
+    task depends on the batches that compute any of ``entries`` of ``stage``, and its priority
+    puts it ahead of queued batches, so a shard is written as soon as its units are."""
+    def submit(fn, stage: str, eids: list[str], tag: str, *args, **kwargs):
+        deps = list({id(f): f for e in eids if (f := unit_future.get((stage, e))) is not None}.values())
+        return client.submit(fn, *args, *deps, **kwargs, pure=False, retries=2, priority=10,
+                             key=f"commit-{stage}-{tag}")
+    return submit
+
+
+def _commit_jobs(plan: Plan, store: Store, submit) -> dict[str, dict[str, Any]]:
+    """Start the commit's reads and writes of unit data, per stage: for each shard
+    (:func:`_shards`) of a stage with table datasets, its Parquet parts
+    (:func:`_shard_task`); for each array dataset, its version (:func:`_arrays_task`).
+
+    A job whose units were all done when planning and whose parts exist needs no task (that is
+    every unchanged shard of an incremental run: its part is reused as it is, nothing is read).
+    ``submit(fn, stage, entries, tag, *args)`` runs the others (on the cluster, or on threads).
+    Returns, per stage, ``{"shards": [(units, job)], "arrays": {dataset: job}}``, a job being
+    anything with ``result()``."""
+    out: dict[str, dict[str, Any]] = {}
+    root = str(store.root)
+    for s in plan.stages:
+        eids = plan.entries_of(s)
+        units = {e: plan.units[(s.name, e)].key for e in eids}
+        tables = [(n, schemas.DATASETS[n].version, schemas.DATASETS[n].table_schema(plan.params[s.name]))
+                  for n in s.outputs if schemas.DATASETS[n].format == "parquet"]
+        jobs: dict[str, Any] = {"shards": [], "arrays": {}}
+        previous = None  # read once per dataset, only if some shard needs a task
+        for shard in (_shards(eids) if tables else []):
+            su = [(e, units[e]) for e in shard]
+            known = {k: plan.markers[(s.name, k)] for _, k in su if (s.name, k) in plan.markers}
+            if len(known) == len(su):  # nothing computed in this run: the parts may all exist
+                ok = [(e, k) for e, k in su if _is_ok(known[k])]
+                rows = [known[k].get("rows") for _, k in ok]
+                parts = {n: (_part_key(n, v, ok) if ok else None, rows) for n, v, _ in tables}
+                if all(None not in rows and (p is None or store.has_part(n, p)) for n, (p, rows) in parts.items()):
+                    jobs["shards"].append((su, _Done({"markers": {}, "parts": parts})))
+                    continue
+            # the task's key names its content (and the store): never shared by other work on a
+            # cluster that outlives the run (--scheduler)
+            tag = f"parts-{digest([root, su])[:16]}"
+            if previous is None:
+                previous = {n: _previous_parts(store, schemas.DATASETS[n]) for n, _, _ in tables}
+            mine = {n: {k: p[k] for _, k in su if k in p} for n, p in previous.items()}
+            jobs["shards"].append((su, submit(_shard_task, s.name, shard, tag, root, s.name, tables, su, known,
+                                              previous=mine)))
+        for n in s.outputs:
+            spec = schemas.DATASETS[n]
+            if spec.format == "parquet":
+                continue
+            su = [(e, units[e]) for e in eids]
+            known = {k: plan.markers[(s.name, k)] for _, k in su if (s.name, k) in plan.markers}
+            ok = [(e, k) for e, k in su if _is_ok(known.get(k))]
+            if len(known) == len(su) and store.version_exists(
+                    n, spec.major, _version_name(spec, ok)):
+                # nothing computed and the version exists: its record, with nothing read
+                jobs["arrays"][n] = _Done(_arrays_task(root, s.name, n, plan.params[s.name], su, known))
+            else:
+                jobs["arrays"][n] = submit(_arrays_task, s.name, eids, f"{n}-{digest([root, su])[:16]}", root,
+                                           s.name, n, plan.params[s.name], su, known)
+        out[s.name] = jobs
+    return out
+
+
+def _thread_submit(pool):
+    """``submit`` for :func:`_commit_jobs` without a cluster: the driver's threads (file reads
+    and Parquet encoding release the GIL)."""
+    def submit(fn, stage, eids, tag, *args, **kwargs):
+        return pool.submit(fn, *args, **kwargs)
+    return submit
+
+
+def _commit_datasets(plan: Plan, store: Store, jobs: dict[str, dict[str, Any]] | None = None,
+                     notes: dict[str, list[dict]] | None = None, timing: dict[str, float] | None = None
+                     ) -> tuple[dict[str, dict], list[dict], dict[str, list[str]]]:
+    """Commit each output dataset from its units (sorted by entry) and the quarantine table.
+
+    Table datasets are made of Parquet parts that the commit jobs wrote (or found), one per
+    shard, linked into the version folder: the driver decodes and encodes no unit data. Array
+    datasets come whole from their job. ``jobs`` are those :func:`_execute` submitted with the
+    batches; without them (nothing was computed) they run here, on threads.
 
     Also returns, for each stage that declares an ``empty_note``, the entries whose unit is
-    usable but holds no rows (an object no grasp fits): not bad input, but worth telling."""
+    usable but holds no rows (an object no grasp fits): not bad input, but worth telling.
+    ``notes``, if given, receives per stage the markers of its ok units (what the dataset
+    stages read as unit notes, :func:`_ok_markers` without reading them again); ``timing``, if
+    given, receives ``wait_s``: the time spent waiting for the jobs (the rest is the driver's)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with contextlib.ExitStack() as stack:
+        if jobs is None:
+            pool = stack.enter_context(ThreadPoolExecutor(max_workers=4))
+            jobs = _commit_jobs(plan, store, _thread_submit(pool))
+        t0 = time.perf_counter()
+        jobs = _gathered(jobs)
+        for st in jobs.values():  # the thread pool's jobs (no cluster): wait for them here too
+            for j in [*(x for _, x in st["shards"]), *st["arrays"].values()]:
+                j.result()
+        if timing is not None:
+            timing["wait_s"] = time.perf_counter() - t0
+        out, quarantine, empty, ok_markers = _finish_commit(plan, store, jobs)
+    if notes is not None:
+        notes.update(ok_markers)
+    return out, quarantine, empty
+
+
+def _gathered(jobs: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """The jobs with every Dask future's result fetched in one ``gather`` (one round trip to
+    the cluster instead of one per shard: ``Future.result()`` fetches each on its own)."""
+    futures = [j for st in jobs.values() for j in [*(x for _, x in st["shards"]), *st["arrays"].values()]
+               if getattr(j, "client", None) is not None]
+    if not futures:
+        return jobs
+    from distributed import wait
+
+    wait(futures)
+    for f in futures:  # a failed job raises in stage order (not in the order they failed)
+        if f.status == "error":
+            f.result()
+    got = {id(f): _Done(v) for f, v in zip(futures, futures[0].client.gather(futures))}
+    return {name: {"shards": [(su, got.get(id(j), j)) for su, j in st["shards"]],
+                   "arrays": {n: got.get(id(j), j) for n, j in st["arrays"].items()}}
+            for name, st in jobs.items()}
+
+
+def _finish_commit(plan: Plan, store: Store, jobs: dict[str, dict[str, Any]]):
     out: dict[str, dict] = {}
     quarantine: list[QuarantineRow] = list(plan.quarantine)
     empty: dict[str, list[str]] = {s.empty_note.key: [] for s in plan.stages if s.empty_note}
+    ok_markers: dict[str, list[dict]] = {}
+    indexes: dict[str, dict[str, dict]] = {}
     for s in plan.stages:
-        ok: list[tuple[str, str]] = []
+        got = {"shards": [(su, j.result()) for su, j in jobs[s.name]["shards"]],
+               "arrays": {n: j.result() for n, j in jobs[s.name]["arrays"].items()}}
+        found = {k: m for _, r in got["shards"] for k, m in r["markers"].items()}
+        for r in got["arrays"].values():
+            found.update(r["markers"])
         eids = plan.entries_of(s)
-        markers = _parallel(lambda e: store.unit_marker(s.name, plan.units[(s.name, e)].key), eids)
-        for eid, m in zip(eids, markers):
+        ok: list[tuple[str, str]] = []
+        markers: dict[str, dict] = {}
+        ok_markers[s.name] = []
+        for eid in eids:
             unit = plan.units[(s.name, eid)]
+            m = plan.markers.get((s.name, unit.key)) or found.get(unit.key)
+            if m is None and unit.key not in found:  # a job that read nothing: read it here
+                m = store.unit_marker(s.name, unit.key)
             if m is None:
                 continue  # blocked by an upstream quarantine
+            markers[unit.key] = m
             if m["status"] == "ok":
                 ok.append((eid, unit.key))
+                ok_markers[s.name].append(dict(m, entry_id=eid))
                 if s.empty_note is not None and m.get("rows") == 0:
                     empty[s.empty_note.key].append(eid)
             else:
@@ -301,15 +593,45 @@ def _commit_datasets(plan: Plan, store: Store) -> tuple[dict[str, dict], list[di
                                                 fingerprint=m.get("fingerprint", "")))
         for name in s.outputs:
             spec = schemas.DATASETS[name]
-            version = digest({"dataset": name, "schema": spec.version, "units": ok})[:20]
-            out[name] = _assemble(store, s.name, spec, version, ok, plan.params[s.name])
+            if spec.format == "parquet":
+                version = _version_name(spec, ok)
+                out[name] = _commit_parts(store, spec, version, ok, got["shards"], plan.params[s.name])
+            else:
+                out[name] = dict(got["arrays"][name]["info"])
             out[name]["schema_version"] = spec.version
+        indexes[s.name] = markers
     q = schemas.QUARANTINE
     rows = sorted({(r.entry, r.source, r.stage, r.reason, r.path, r.fingerprint) for r in quarantine})
     qtable = pa.Table.from_pylist([dict(zip(q.schema.names, r)) for r in rows], schema=q.schema)
     out[q.name] = store.commit_table(q.name, q.major, digest({"rows": rows})[:20], [qtable], q.schema)
     out[q.name]["schema_version"] = q.version
-    return out, [dict(zip(q.schema.names, r)) for r in rows], empty
+    for stage, markers in indexes.items():  # the next plan reads one file per stage
+        if markers != plan.indexed.get(stage):  # (unchanged: not rewritten, a rerun writes nothing)
+            write_marker_index(store, stage, markers)
+    return out, [dict(zip(q.schema.names, r)) for r in rows], empty, ok_markers
+
+
+def _commit_parts(store: Store, spec: schemas.DatasetSpec, version: str, ok: list[tuple[str, str]],
+                  shards: list[tuple[list, dict]], params: Any) -> dict[str, Any]:
+    """A table dataset version from its shards' parts (in entry order), and its record in
+    ``cache/_assembled`` (the units and their rows, which ``committed_units`` reads)."""
+    parts, rows, part_units = [], [], []
+    for _, r in shards:
+        key, n = r["parts"][spec.name]
+        if key is not None:
+            parts.append(key)
+            rows += n
+            part_units.append(len(n))
+    if len(rows) != len(ok):  # the shards cover every ok unit, or the commit is wrong: refuse it
+        raise RuntimeError(f"{spec.name}: the parts hold {len(rows)} units, the commit {len(ok)}")
+    exists = store.version_exists(spec.name, spec.major, version)
+    info = store.commit_parts(spec.name, spec.major, version, parts, sum(rows), spec.table_schema(params))
+    if not exists:
+        _record_assembly(store, spec, version, ok, rows, part_units)
+    return info
+
+
+_commit_parts = _names_dataset(_commit_parts)  # a full disk while committing names the dataset
 
 
 def _parallel(fn, items: list) -> list:
@@ -359,7 +681,7 @@ def committed_units(store: Store, name: str, version: str | None = None) -> dict
     if rec is None or rec.get("status") != "ok":
         return {}
     units = [(str(e), str(k)) for e, k in rec.get("units", [])]
-    if digest({"dataset": name, "schema": spec.version, "units": units})[:20] != str(version):
+    if _version_name(spec, units) != str(version):
         return {}
     return dict(units)
 
@@ -381,22 +703,49 @@ def _committed_rows(store: Store, spec: schemas.DatasetSpec, ok: list[tuple[str,
     units = [(str(e), str(k)) for e, k in rec.get("units", [])]
     rows = [int(n) for n in rec.get("unit_rows", [])]
     if len(rows) != len(units) or \
-            digest({"dataset": spec.name, "schema": spec.version, "units": units})[:20] != info["version"]:
+            _version_name(spec, units) != info["version"]:
         return None
     where, start = {}, 0
     for u, n in zip(units, rows):
         where[u] = (start, n)
         start += n
-    if not any(u in where for u in ok):
+    if ok is not None and not any(u in where for u in ok):
         return None
     return info, where, start
 
 
 def _record_assembly(store: Store, spec: schemas.DatasetSpec, version: str,
-                     ok: list[tuple[str, str]], rows: list[int]) -> None:
-    store.write_unit(_ASSEMBLED, _assembly_key(spec, version),
-                     {"status": "ok", "dataset": spec.name, "version": version,
-                      "units": [list(u) for u in ok], "unit_rows": [int(n) for n in rows]})
+                     ok: list[tuple[str, str]], rows: list[int], part_units: list[int] | None = None) -> None:
+    """``part_units``: how many units each Parquet part of the version holds, in file order
+    (the next commit slices unchanged units from those parts, :func:`_previous_parts`)."""
+    rec = {"status": "ok", "dataset": spec.name, "version": version,
+           "units": [list(u) for u in ok], "unit_rows": [int(n) for n in rows]}
+    if part_units is not None:
+        rec["part_units"] = [int(n) for n in part_units]
+    store.write_unit(_ASSEMBLED, _assembly_key(spec, version), rec)
+
+
+def _previous_parts(store: Store, spec: schemas.DatasetSpec) -> dict[str, tuple[str, int, int]]:
+    """Where each unit of the committed version of a table dataset lies among its Parquet parts:
+    ``unit key -> (file, first row, rows)`` (empty if unknown). The version's record must hash
+    back to its name and name the units of each part, in the committed files' order."""
+    found = _committed_rows(store, spec, None)
+    if found is None:
+        return {}
+    info, where, _ = found
+    rec = store.unit_marker(_ASSEMBLED, _assembly_key(spec, info["version"])) or {}
+    per_part = rec.get("part_units")
+    files = [f for f in info.get("files", []) if f.endswith(".parquet")]
+    if not per_part or len(per_part) != len(files) or sum(per_part) != len(where):
+        return {}
+    out, units = {}, sorted(where.items(), key=lambda x: x[1][0])  # in row order
+    i = 0
+    for f, n in zip(files, per_part):
+        first = units[i][1][0] if n else 0
+        for (_, key), (start, rows) in units[i:i + n]:
+            out[key] = (f"{info['path']}/{f}", start - first, rows)
+        i += n
+    return out
 
 
 def _owners_match(column, where: dict[tuple[str, str], tuple[int, int]]) -> bool:
@@ -464,6 +813,10 @@ def _unit_arrays(store: Store, stage: str, spec: schemas.DatasetSpec,
 def _assemble(store: Store, stage: str, spec: schemas.DatasetSpec, version: str,
               ok: list[tuple[str, str]], params: Any = None) -> dict[str, Any]:
     """One dataset version from the ok units ``(entry_id, key)`` of a stage, in entry order.
+
+    The runner uses it for array datasets (in :func:`_arrays_task`); table datasets are
+    committed from their parts (:func:`_commit_parts`), and a table here is the single-part
+    assembly of before, which bench/bench_incremental.py times as the baseline.
 
     Unchanged units' rows come from the committed version of the dataset where it records
     them (so a run that changed 1 % of a catalog reads one file per dataset and that 1 % of
@@ -659,21 +1012,24 @@ def run_pipeline(catalog_path: str | Path, store_root: str | Path, opts: RunOpti
         with contextlib.ExitStack() as stack:
             cluster = _LazyCluster(stack, opts, echo, cluster_info)
             t_exec = time.perf_counter()
+            jobs = None
             if plan.missing:
                 t_up = cluster.client_started()
                 phase["what"] = "computing the units (a worker could not write its unit files)"
-                results = _execute(plan, store, cluster.client, opts)
+                results, jobs = _execute(plan, store, cluster.client, opts)
                 compute_seconds = time.perf_counter() - t_up
             exec_seconds = time.perf_counter() - t_exec
             t_commit = time.perf_counter()
             phase["what"] = "committing the datasets"
-            datasets, quarantine, no_rows = _commit_datasets(plan, store)
+            ok_markers: dict[str, list[dict]] = {}
+            commit_timing: dict[str, float] = {}
+            datasets, quarantine, no_rows = _commit_datasets(plan, store, jobs, ok_markers, commit_timing)
             commit_seconds = time.perf_counter() - t_commit
             t_ds = time.perf_counter()
             ds_outputs, ds_stats, ds_notes = run_dataset_stages(
                 plan.dataset_stages, plan.dataset_params, opts.seed, store, datasets,
                 lambda st: (phase.update(what=f"running the dataset stage {st!r}"), cluster.map_for(st))[1],
-                lambda st: _ok_markers(plan, store, st), echo=echo)
+                lambda st: ok_markers.get(st, []), echo=echo)  # as _ok_markers, already read
             cluster.close_bars()
             datasets.update(ds_outputs)
             dataset_seconds = time.perf_counter() - t_ds
@@ -702,6 +1058,8 @@ def run_pipeline(catalog_path: str | Path, store_root: str | Path, opts: RunOpti
             "timings": {"plan_s": plan_seconds, "execute_s": exec_seconds,
                         "compute_s": compute_seconds,  # from cluster up to the last task
                         "commit_s": commit_seconds, "dataset_stages_s": dataset_seconds,
+                        # of commit_s: waiting for the parts and array versions the workers write
+                        "commit_wait_s": commit_timing.get("wait_s", 0.0),
                         "total_s": time.perf_counter() - t_start},
             "committed": changed,
             **ds_notes,

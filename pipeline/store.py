@@ -5,6 +5,9 @@ Layout (paths relative to the store root)::
     cache/<stage>/<kk>/<key>.json        unit marker, written last: the unit is done iff it exists
     cache/<stage>/<kk>/<key>.parquet     the unit's table (one entry's rows)
     cache/<stage>/<kk>/<key>.npz         the unit's arrays (a mesh, patches); never pickled
+    cache/<stage>/index.json             the markers of the stage's units the last commit used
+    cache/_parts/<dataset>/<kk>/<key>.parquet   one Parquet part (a shard of consecutive units),
+                                         content-addressed, linked into dataset versions
     <dataset>/v<major>/<version>/        a committed dataset version (Parquet parts, or
                                          index.parquet + <dataset>.zarr for array datasets)
     runs/<run_id>/manifest.json          what a run did, with what, and how long it took
@@ -57,6 +60,8 @@ __all__ = ["Store", "atomic_write_bytes", "write_parquet_bytes", "StoreError", "
 
 _ROW_GROUP = 128 * 1024
 _ROWS_PER_PART = 1 << 20
+#: ``cache/_parts/``: Parquet parts of table datasets, named by the units they hold
+PARTS = "_parts"
 
 
 def write_parquet_bytes(table: pa.Table) -> bytes:
@@ -296,6 +301,47 @@ class Store:
 
         rel, done = self._write_version(name, major, version, write)
         return {"path": rel, "files": done["files"]}
+
+    # -- Parquet parts: shards of a table dataset, written by workers ----------------------
+    @staticmethod
+    def part_rel(name: str, key: str) -> str:
+        """Where the part ``key`` of dataset ``name`` lies (relative to the root)."""
+        return f"cache/{PARTS}/{name}/{key[:2]}/{key}.parquet"
+
+    def has_part(self, name: str, key: str) -> bool:
+        return self.backend.is_file(self.part_rel(name, key))
+
+    def write_part(self, name: str, key: str, tables: list[pa.Table], schema: pa.Schema) -> int:
+        """Write the rows of ``tables`` (in order) as the part ``key`` of dataset ``name``, one
+        atomic file; return its rows.
+
+        The table is made one chunk per column before it is encoded: Parquet's page
+        boundaries follow the chunks of the table written, so the bytes then depend on the
+        rows alone (not on how many unit files, or which slices, they came from)."""
+        fixed = [t if t.schema.equals(schema) else t.select(schema.names).cast(schema) for t in tables]
+        table = pa.concat_tables(fixed or [schema.empty_table()]).combine_chunks()
+        self.backend.set(self.part_rel(name, key), write_parquet_bytes(table))
+        return table.num_rows
+
+    def commit_parts(self, name: str, major: int, version: str, parts: list[str], rows: int,
+                     schema: pa.Schema) -> dict[str, Any]:
+        """A table dataset version made of existing parts (``write_part`` keys, in row order):
+        each becomes ``part-<i>.parquet`` of the version folder by :meth:`StorageBackend.copy`
+        (a hard link locally, a server-side copy on object storage), so nothing is decoded or
+        encoded here. No parts: one empty part, as :meth:`commit_table` writes."""
+        def write(prefix: str) -> tuple[list[str], int]:
+            if not parts:
+                self.backend.set(f"{prefix}/part-00000.parquet", write_parquet_bytes(schema.empty_table()))
+                return ["part-00000.parquet"], 0
+            names = [f"part-{i:05d}.parquet" for i in range(len(parts))]
+            for n, key in zip(names, parts):
+                self.backend.copy(self.part_rel(name, key), f"{prefix}/{n}")
+            return names, rows
+
+        rel, done = self._write_version(name, major, version, write)
+        files = [f for f in done["files"] if f.endswith(".parquet")]
+        return {"path": rel, "version": version, "format": "parquet", "files": files,
+                "rows": rows if parts else self._rows(rel, done, files)}  # the parts' rows are known
 
     def commit_table(self, name: str, major: int, version: str, tables: Iterable[pa.Table],
                      schema: pa.Schema) -> dict[str, Any]:

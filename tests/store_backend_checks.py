@@ -196,6 +196,16 @@ class BackendChecks:
         backend.set_if_not_exists("x/lock", b"third")
         assert backend.get("x/lock") == b"third"
 
+    def test_copy_gives_the_same_bytes_and_leaves_the_source(self, store, backend):
+        backend.set("c/src", b"part bytes")
+        backend.copy("c/src", "d/e/dst")
+        assert backend.get("d/e/dst") == b"part bytes" and backend.get("c/src") == b"part bytes"
+        backend.delete("d/e/dst")  # deleting the copy (gc of a version) keeps the source
+        assert backend.get("c/src") == b"part bytes" and not backend.exists("d/e/dst")
+        with pytest.raises(FileNotFoundError):
+            backend.copy("c/missing", "d/x")
+        assert _temporaries(store) == []
+
     def test_set_if_not_exists_leaves_no_temporary(self, store, backend):
         backend.set_if_not_exists("x/lock", b"1")
         with pytest.raises(FileExistsError):
@@ -454,6 +464,35 @@ class BackendChecks:
         monkeypatch.undo()
         info = store.commit_table("robustness", 1, "v1", [_table()], SCHEMA)
         assert store.has_version(info["path"]) and store.read_dataset("robustness", info).equals(_table())
+        assert _files(store, info["path"]) == {"part-00000.parquet": write_parquet_bytes(_table())}
+
+    def test_commit_parts_round_trip_and_reference_bytes(self, store, monkeypatch):
+        a, b = _table(2), _table(3, offset=2)
+        assert store.write_part("robustness", "aa" * 32, [a], SCHEMA) == 2
+        assert store.write_part("robustness", "bb" * 32, [b.slice(0, 1), b.slice(1)], SCHEMA) == 3
+        assert store.has_part("robustness", "aa" * 32) and not store.has_part("robustness", "cc" * 32)
+        info = store.commit_parts("robustness", 1, "v1", ["aa" * 32, "bb" * 32], 5, SCHEMA)
+        assert {k: info[k] for k in ("path", "format", "files", "rows")} == {
+            "path": "robustness/v1/v1", "format": "parquet", "rows": 5,
+            "files": ["part-00000.parquet", "part-00001.parquet"]}
+        assert _files(store, info["path"]) == {"part-00000.parquet": write_parquet_bytes(a),
+                                               "part-00001.parquet": write_parquet_bytes(b)}
+        assert store.read_dataset("robustness", info).equals(pa.concat_tables([a, b]))
+        log = _record_writes(monkeypatch, store.backend)  # an existing version: nothing written
+        assert store.commit_parts("robustness", 1, "v1", ["aa" * 32, "bb" * 32], 5, SCHEMA) == info and log == []
+
+    def test_a_parts_version_killed_before_completion_is_invisible(self, store, monkeypatch):
+        store.write_part("robustness", "aa" * 32, [_table()], SCHEMA)
+
+        def die(*a, **k):
+            raise _Killed
+
+        monkeypatch.setattr(store, "_mark_complete", die)
+        with pytest.raises(_Killed):
+            store.commit_parts("robustness", 1, "v1", ["aa" * 32], 3, SCHEMA)
+        assert not store.has_version("robustness/v1/v1")
+        monkeypatch.undo()
+        info = store.commit_parts("robustness", 1, "v1", ["aa" * 32], 3, SCHEMA)
         assert _files(store, info["path"]) == {"part-00000.parquet": write_parquet_bytes(_table())}
 
     def test_a_failing_zarr_version_stays_incomplete(self, store):

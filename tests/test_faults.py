@@ -43,7 +43,8 @@ DASK = Path(sys.executable).parent / "dask"
 
 
 def _markers(store, stage):
-    return list((store / "cache" / stage).rglob("*.json"))
+    # the unit markers (cache/<stage>/<kk>/<key>.json), not the stage's marker index beside them
+    return [p for p in (store / "cache" / stage).rglob("*.json") if p.name != "index.json"]
 
 
 def _cli(*args):
@@ -85,9 +86,17 @@ def test_killed_driver_resumes_redoing_only_unfinished_units(tmp_path, catalog, 
     time.sleep(0.5)  # a unit write in flight when the group died is finished or never visible
     done_before = {s: len(_markers(store, s)) for s in STAGES}
     assert 0 < done_before["robustness"] < len(NAMES)
-    # nothing is visible: no commit pointer, no dataset version, no run manifest
+    # nothing is visible: no commit pointer, no run manifest. An array dataset's version may
+    # already be whole on disk (its commit job runs on the workers as soon as its stage is
+    # done, docs/store.md): a complete folder named by its content, which nothing names and
+    # the resumed run reuses; never a half-written one (those stay under .tmp- names)
     assert not (store / "current.json").exists()
-    assert not [p for p in store.iterdir() if p.name not in {"cache", "runs", ".lock"} and not p.name.startswith(".tmp-")]
+    versions = [p for p in store.iterdir() if p.name not in {"cache", "runs", ".lock"} and not p.name.startswith(".tmp-")]
+    assert {p.name for p in versions} <= {"patches"}, versions
+    for p in versions:
+        got = [v for major in p.iterdir() for v in major.iterdir()]
+        assert all(v.name.startswith(".tmp-") or (v / "index.parquet").is_file() and (v / "patches.zarr").is_dir()
+                   for v in got), got
     assert not list((store / "runs").glob("*/manifest.json"))
 
     resumed = run_pipeline(catalog, store, RunOptions(scheduler=cluster2, progress=False))
