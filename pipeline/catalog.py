@@ -14,6 +14,7 @@ A catalog file looks like::
         scale: 1.0                          # optional extra factor (e.g. a URDF scale)
         id: "{parent}"                      # object_id template: {parent} {stem} {name}
         masses: meshes/ycb/masses.csv       # optional, columns object,mass_kg
+        categories: meshes/ycb/categories.csv  # optional, columns object,category[,material]
       planner:
         kind: grasps                        # user grasps to label (Parquet)
         path: grasps/planner.parquet        # columns object_id, center, axis, width[, approach]
@@ -21,6 +22,7 @@ A catalog file looks like::
         kind: rendered_scenes               # scenes rendered from a mesh source
         meshes: ycb
         scenes: 12
+        draw: random                        # or cycle: scene i takes the next objects in id order
         render: {objects_per_scene: [3, 5], width: 640, height: 480}   # RenderParams fields
       realsense:
         kind: captures                      # real RGB-D frames
@@ -110,7 +112,8 @@ __all__ = [
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
 _MESH_SUFFIXES = {".obj", ".stl", ".ply", ".off", ".glb", ".gltf"}
 _TOP_KEYS = {"root", "allow_outside_root", "gripper", "params", "sources", "datasets", "description"}
-_MESH_KEYS = {"kind", "glob", "units", "scale", "id", "masses", "sample_grasps", "description"}
+_MESH_KEYS = {"kind", "glob", "units", "scale", "id", "masses", "categories", "sample_grasps",
+              "description"}
 _GRASP_KEYS = {"kind", "path", "description"}
 _ID_FIELDS = {"parent", "stem", "name", "source"}
 
@@ -160,6 +163,8 @@ class MeshEntry:
     mass_kg: float | None
     extra_scale: float = 1.0
     sample_grasps: bool = True
+    category: str | None = None
+    material: str | None = None
 
     kind = "object"
 
@@ -239,6 +244,7 @@ class SceneSource:
     scenes: int
     render: tuple[tuple[str, Any], ...]
     objects: tuple[str, ...] | None = None  # the object ids scenes draw from (default: all)
+    draw: str = "random"  # "random": k objects drawn per scene; "cycle": scene i takes the next k in order
 
 
 @dataclass
@@ -290,6 +296,30 @@ def _read_masses(path: Path, where: str, problems: list[Problem]) -> dict[str, f
     except OSError as exc:
         problems.append(Problem(where, f"cannot read masses file: {exc.strerror}"))
     return masses
+
+
+def _read_categories(path: Path, where: str, problems: list[Problem]) -> dict[str, tuple[str, str | None]]:
+    """``object,category[,material]`` rows → object id → (category, material or None)."""
+    out: dict[str, tuple[str, str | None]] = {}
+    try:
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            if not reader.fieldnames or not {"object", "category"} <= set(reader.fieldnames):
+                problems.append(Problem(where, f"{path.name} needs columns object,category (material optional)"))
+                return out
+            for i, row in enumerate(reader, start=2):
+                oid, cat = (row.get("object") or "").strip(), (row.get("category") or "").strip()
+                mat = (row.get("material") or "").strip() or None
+                if not oid or not cat:
+                    problems.append(Problem(where, f"{path.name} line {i}: object and category must not be empty"))
+                    continue
+                if oid in out:
+                    problems.append(Problem(where, f"{path.name} line {i}: object {oid!r} listed twice"))
+                    continue
+                out[oid] = (cat, mat)
+    except OSError as exc:
+        problems.append(Problem(where, f"cannot read categories file: {exc.strerror}"))
+    return out
 
 
 def _static_prefix(pattern: str) -> str:
@@ -349,6 +379,11 @@ def _mesh_source(name: str, cfg: dict, spec: CatalogSpec, allow_outside: bool) -
         mp = _resolve(spec.root, str(cfg["masses"]), spec.root, allow_outside, where, problems)
         if mp is not None:
             masses = _read_masses(mp, where, problems)
+    categories: dict[str, tuple[str, str | None]] = {}
+    if "categories" in cfg:
+        cp = _resolve(spec.root, str(cfg["categories"]), spec.root, allow_outside, where, problems)
+        if cp is not None:
+            categories = _read_categories(cp, where, problems)
     root = spec.root
     matched = sorted(Path(p) for p in _glob.glob(str(root / pattern), recursive=True) if Path(p).is_file())
     files = [p for p in matched if p.suffix.lower() in _MESH_SUFFIXES]
@@ -371,6 +406,7 @@ def _mesh_source(name: str, cfg: dict, spec: CatalogSpec, allow_outside: bool) -
             file_type=p.suffix.lower().lstrip("."), units=units,
             scale=float(UNITS[units] * scale), mass_kg=masses.get(oid), extra_scale=float(scale),
             sample_grasps=bool(cfg.get("sample_grasps", True)),
+            category=categories.get(oid, (None, None))[0], material=categories.get(oid, (None, None))[1],
         ))
 
 
@@ -408,7 +444,9 @@ _CAPTURE_KEYS = {"kind", "format", "glob", "depth", "color", "id", "camera", "de
 _CAPTURE_FORMATS = ("npz", "png", "npy")
 _FILE_FIELDS = {"dir", "stem", "name", "match"}
 _WORKSPACE_KINDS = ("mask", "polygon", "box_px", "box")
-_SCENE_KEYS = {"kind", "meshes", "objects", "scenes", "render", "description"}
+_SCENE_KEYS = {"kind", "meshes", "objects", "scenes", "draw", "render", "description"}
+#: how a scene source picks each scene's objects (see :func:`graspforge.pipeline.plan.scene_entries`)
+SCENE_DRAWS = ("random", "cycle")
 
 
 def _template(where: str, template: str, allowed: set[str], problems: list[Problem]) -> bool:
@@ -685,9 +723,13 @@ def _scene_source(name: str, cfg: dict, spec: CatalogSpec, allow_outside: bool) 
     if objects is not None and (not isinstance(objects, list) or not all(isinstance(o, str) for o in objects)):
         spec.problems.append(Problem(where, "objects is a list of object ids of the mesh source"))
         return
+    draw = cfg.get("draw", "random")
+    if draw not in SCENE_DRAWS:
+        spec.problems.append(Problem(where, f"draw must be one of {', '.join(SCENE_DRAWS)}; got {draw!r}"))
+        return
     spec.scene_sources.append(SceneSource(name=name, meshes=meshes, scenes=n,
                                           render=tuple(sorted((k, _freeze(v)) for k, v in render.items())),
-                                          objects=tuple(objects) if objects else None))
+                                          objects=tuple(objects) if objects else None, draw=draw))
 
 
 def _freeze(v: Any) -> Any:

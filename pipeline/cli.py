@@ -136,9 +136,10 @@ def _cmd_status(args) -> int:
     from .plan import dataset_stage_status, entry_changes
 
     todo = plan.summary()
-    print(f"{'stage':<12} {'units':>6} {'cached':>7} {'to run':>7}")
+    w = max([12, *(len(n) for n in todo)])
+    print(f"{'stage':<{w}} {'units':>6} {'cached':>7} {'to run':>7}")
     for name, s in todo.items():
-        print(f"{name:<12} {s['units']:>6} {s['cached']:>7} {s['to_compute']:>7}")
+        print(f"{name:<{w}} {s['units']:>6} {s['cached']:>7} {s['to_compute']:>7}")
     store = Store(args.store)
     ch = entry_changes(plan, store)
     print()

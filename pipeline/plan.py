@@ -97,18 +97,25 @@ class SceneEntry:
 
 
 def scene_entries(src: SceneSource, object_ids: list[str], seed: int) -> list[SceneEntry]:
-    """Expand a scene source: scene ``i`` places ``k`` objects drawn without replacement from
-    the sorted object ids of its mesh source, with ``k`` uniform in ``objects_per_scene``, both
-    from the scene's own seed (so adding a mesh changes only the draws, never the ids)."""
+    """Expand a scene source: scene ``i`` places ``k`` objects of the sorted object ids of its
+    mesh source, with ``k`` uniform in ``objects_per_scene`` from the scene's own seed (so adding a
+    mesh changes only the draws, never the ids). ``draw: random`` draws them without
+    replacement; ``draw: cycle`` takes the next ``k`` ids in order, wrapping around (every object
+    appears equally often: scene ``i`` of a one-object source shows object ``i mod n``)."""
     render = dict(src.render)
     lo, hi = render.get("objects_per_scene", (3, 6))
     ids = sorted(object_ids)
     out = []
+    nxt = 0
     for i in range(src.scenes):
         sid = f"{src.name}-{i:04d}"
         rng = seeded_rng(seed, "scene_objects", sid)
         k = int(min(len(ids), rng.integers(int(lo), int(hi) + 1)))
-        chosen = tuple(ids[j] for j in rng.choice(len(ids), size=k, replace=False)) if k else ()
+        if getattr(src, "draw", "random") == "cycle":
+            chosen = tuple(ids[(nxt + j) % len(ids)] for j in range(k))
+            nxt += k
+        else:
+            chosen = tuple(ids[j] for j in rng.choice(len(ids), size=k, replace=False)) if k else ()
         out.append(SceneEntry(entry_id=sid, source=src.name, index=i, object_ids=chosen, render=src.render))
     return out
 
@@ -283,7 +290,9 @@ def _entry_fingerprint(e: Any, file_fp: str) -> dict[str, Any]:
     if e.kind == "object":
         return {"file": file_fp, "object_id": e.entry_id, "source": e.source, "path": e.rel_path,
                 "units": e.units, "scale": e.scale, "extra_scale": e.extra_scale,
-                "mass_kg": e.mass_kg, "sample_grasps": e.sample_grasps}
+                "mass_kg": e.mass_kg, "sample_grasps": e.sample_grasps,
+                # only when set: a catalog without categories keeps its keys
+                **({"category": e.category, "material": e.material} if e.category is not None else {})}
     if e.kind == "real":
         return {"files": file_fp, "frame_id": e.entry_id, "source": e.source,
                 "paths": e.rel_paths, "capture": e.capture}

@@ -1412,6 +1412,10 @@ def _page(run: _Run) -> str:
         from graspforge.report.physics import physics_section
 
         sections.append(("physics", "Physical check of grasps", lambda: physics_section(run)))
+    if run.has("rectangle_metrics"):  # report/rectangles.py (METHODS G, papers/004), imported here likewise
+        from graspforge.report.rectangles import rectangles_section
+
+        sections.append(("rectangles", "Grasp rectangles (cascaded forests)", lambda: rectangles_section(run)))
     sections = [(a, f"{i}. {t}", f) for i, (a, t, f) in enumerate(sections, 1)]
     body = "".join(_section(a, t, f) for a, t, f in sections)
     nav = "".join(f'<a href="#{a}">{_e(t)}</a>' for a, t, _ in sections)

@@ -44,9 +44,14 @@ __all__ = [
     "FEATURE_SELECTION",
     "SUBSET_CURVE",
     "RECTANGLES",
+    "REGIONS",
     "GRASP_COVERAGE",
     "CONVEX_PARTS",
     "GRASP_SIM",
+    "OBJECT_CATEGORIES",
+    "RECTANGLE_PREDICTIONS",
+    "RECTANGLE_METRICS",
+    "RECTANGLE_COMPARISONS",
     "DATASETS",
     "descriptors_schema",
     "disc_size",
@@ -676,6 +681,55 @@ RECTANGLES = DatasetSpec(
     ),
 )
 
+
+def _regions_schema(params: Any = None) -> pa.Schema:
+    """regions columns; ``features`` holds 5 maps x 3 channels x (8 + 2 + thumbnail_px²) values
+    and ``crop`` crop_px² values, so their lengths follow the ``regions`` params."""
+    t = int(params.thumbnail_px) if params is not None else 8
+    c = int(params.crop_px) if params is not None else 64
+    xy = pa.list_(pa.float64(), 2)
+    return pa.schema(
+        [
+            ("frame_id", pa.string()),
+            ("region_id", pa.int32()),  # 0..n-1 within the frame: object rows first, then surfels
+            ("level", pa.string()),  # "object" (hypothesis) or "surfel"
+            ("hypothesis", pa.int32()),  # its object hypothesis: mask instance or depth segment id, >= 1
+            ("object_id", pa.string()),  # rendered: the object of frame.objects (mask k -> k-1); else null
+            ("parent_region", pa.int32()),  # surfels: the object row's region_id; -1 on object rows
+            ("n_px", pa.int32()),  # pixels of the region
+            ("centroid_px", xy),  # mean pixel (x = column, y = row), px
+            ("axis_angle", pa.float64()),  # major axis of the pixel scatter in the image, rad, [0, pi)
+            ("extent_px", xy),  # std of pixel coordinates along the major and minor axes, px (>= 0.5)
+            ("centroid_m", VEC3),  # mean back-projected point, camera frame, m
+            ("normal", VEC3),  # unit mean normal (toward the camera), camera frame
+            ("depth_m", pa.float64()),  # median depth of the region's pixels, m
+            # masks: share of the instance's mask pixels with valid depth (surfels 1);
+            # depth segments: share of pixels with measured (not hole-filled) depth
+            ("valid_share", pa.float64()),
+            # pooled region maps (stages/scene/regions.py: region_feature_names): per map
+            # (colour, colour_derivative, normals, angle, distance) and channel: 8-bin histogram
+            # (sums to 1), mean, std, thumbnail_px² thumbnail; units of the map (Lab, Lab/px, 1, rad, m)
+            ("features", pa.list_(pa.float32(), 15 * (10 + t * t))),
+            # object rows: min-pooled obstacle depth (support inliers and invalid = NaN), m,
+            # crop_px x crop_px row-major; null on surfel rows
+            ("crop", pa.list_(pa.float32(), c * c)),
+            ("crop_origin_px", xy),  # top-left corner (x0, y0) of the crop window, image px; null on surfels
+            ("crop_cell_px", pa.float64()),  # side of a crop cell, image px; null on surfels
+            ("hypothesis_source", pa.string()),  # "masks" or "depth"
+        ]
+    )
+
+
+REGIONS = DatasetSpec(
+    name="regions",
+    version="1.0",
+    format="parquet",
+    description="Object hypotheses and their surfels per frame with pooled region maps and, per "
+                "object, an obstacle-depth crop (METHODS G2).",
+    schema=_regions_schema(),
+    schema_from=_regions_schema,
+)
+
 GRASP_COVERAGE = DatasetSpec(
     name="grasp_coverage",
     version="1.1",
@@ -738,12 +792,97 @@ GRASP_SIM = DatasetSpec(
     ),
 )
 
+OBJECT_CATEGORIES = DatasetSpec(
+    name="object_categories",
+    version="1.0",
+    format="parquet",
+    description="One row per mesh: its category and material from the catalog's categories table "
+                "(null when not listed; METHODS G, I).",
+    schema=pa.schema(
+        [
+            ("object_id", pa.string()),
+            ("source", pa.string()),
+            ("category", pa.string()),  # e.g. "can", "box", "fruit"; null: not in the table
+            ("material", pa.string()),  # e.g. "metal", "paper"; null: not given
+        ]
+    ),
+)
+
+RECTANGLE_PREDICTIONS = DatasetSpec(
+    name="rectangle_predictions",
+    version="1.0",
+    format="parquet",
+    description="Top-1 grasp rectangle per frame, split and variant of the cascaded forests, out of "
+                "fold, with the rectangle metric and the physical check (METHODS G4, G5).",
+    schema=pa.schema(
+        [
+            ("frame_id", pa.string()),
+            ("split", pa.string()),  # "image" or "object" (5-fold, out of fold)
+            ("fold", pa.int32()),
+            # surfel_only, object_only, fused, fused_mode, selective, rect_regressor, scene_forest
+            ("variant", pa.string()),
+            ("object_id", pa.string()),  # the top-1 hypothesis' object
+            ("corners", pa.list_(pa.float64(), 8)),  # predicted rectangle, pixels (x0, y0, ..., x3, y3)
+            ("n_truth", pa.int32()),  # positive ground-truth rectangles of the frame
+            ("correct", pa.bool_()),  # 30 deg and Jaccard > 0.25 with some positive; null: no positive
+            ("matched", pa.bool_()),  # some candidate matches it (its physical labels are known)
+            ("feasible", pa.bool_()),  # the best-matching candidate is feasible (robust, collision-free, reachable)
+        ]
+    ),
+)
+
+RECTANGLE_METRICS = DatasetSpec(
+    name="rectangle_metrics",
+    version="1.0",
+    format="parquet",
+    description="Rectangle and recognition accuracy of the cascaded forests per split, variant and "
+                "setting, with 95 % cluster-bootstrap intervals (METHODS G1, G4, G5).",
+    schema=pa.schema(
+        [
+            ("split", pa.string()),
+            ("variant", pa.string()),
+            ("setting", pa.string()),  # "" main; beta=, omega=, depth=, trees= sweeps; maps=rgbd|rgb|depth
+            # rectangle_accuracy, recognition_accuracy, feasible_share, matched_share
+            ("metric", pa.string()),
+            ("value", pa.float64()),
+            ("lo", pa.float64()),  # 2.5 % bootstrap percentile
+            ("hi", pa.float64()),  # 97.5 %
+            ("n_clusters", pa.int32()),  # frames (image split) or objects (object split)
+            # frames counted (rectangle metrics: frames with a positive rectangle) or hypotheses
+            # (recognition)
+            ("n_rows", pa.int32()),
+        ]
+    ),
+)
+
+RECTANGLE_COMPARISONS = DatasetSpec(
+    name="rectangle_comparisons",
+    version="1.0",
+    format="parquet",
+    description="Paired sign-flip tests of rectangle accuracy, fused and selective against "
+                "object-only and surfel-only, Holm-adjusted per split (METHODS G).",
+    schema=pa.schema(
+        [
+            ("split", pa.string()),
+            ("variant", pa.string()),
+            ("reference", pa.string()),
+            ("metric", pa.string()),
+            ("difference", pa.float64()),  # mean per-cluster accuracy difference, variant - reference
+            ("p_value", pa.float64()),
+            ("p_holm", pa.float64()),
+            ("n_clusters", pa.int32()),
+            ("method", pa.string()),  # exact, monte_carlo or trivial
+        ]
+    ),
+)
+
 DATASETS: dict[str, DatasetSpec] = {
     s.name: s for s in (OBJECTS, GRASPS, ROBUSTNESS, PATCHES, PATCH_PAIRS, QUARANTINE, STABLE_POSES, FRAMES,
                         CANDIDATES, FRAME_DIAGNOSTICS, DESCRIPTORS, REPLICAS, REPLICA_PARAMS, CANDIDATE_LABELS,
                         PFC_PREDICTIONS, SCENE_PREDICTIONS, REPLICA_PREDICTIONS, METRICS, COMPARISONS,
-                        ACCEPTANCE, FEATURE_SELECTION, SUBSET_CURVE, RECTANGLES, GRASP_COVERAGE,
-                        CONVEX_PARTS, GRASP_SIM)
+                        ACCEPTANCE, FEATURE_SELECTION, SUBSET_CURVE, RECTANGLES, REGIONS, GRASP_COVERAGE,
+                        CONVEX_PARTS, GRASP_SIM, OBJECT_CATEGORIES,
+                        RECTANGLE_PREDICTIONS, RECTANGLE_METRICS, RECTANGLE_COMPARISONS)
 }
 
 

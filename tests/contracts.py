@@ -886,7 +886,8 @@ def check_empty_input(s: decl.Stage, data: ContractData) -> None:
     files, and, for a stage that reads nothing but a loaded mesh or frame, that mesh or frame
     without vertices or pixel rows (the entry's own record stays otherwise). A returned output must pass the schema check, and every table that carries an
     emptied table's id column, every row-aligned array, and (when no table was emptied) every
-    table must hold no rows. Dataset stages: every required dataset with no rows, every optional
+    table must hold no rows (a stage reading only its catalog entry has nothing to empty: only
+    its schema is checked). Dataset stages: every required dataset with no rows, every optional
     one absent (None, as the engine passes an empty one) and no unit notes."""
     if s.per == "dataset":
         ds = data.dataset
@@ -922,7 +923,11 @@ def check_empty_input(s: decl.Stage, data: ContractData) -> None:
             raise AssertionError(f"{s.name}/{eid} ({kind}) on empty input raised {_described(exc)}") from None
         problems = _unit_problems(s, out, plan.params[s.name])
         t = out.table
-        if t is not None and t.num_rows and (not table_emptied or set(ids) & set(t.column_names)):
+        # a stage that reads only the catalog entry (its settings: object_categories) has no
+        # data to empty: its one record per entry is its whole output
+        entry_only = not any(isinstance(i, (decl.Table, decl.Arrays, decl.Loaded, decl.SceneObjects,
+                                            decl.UserGrasps, decl.EntryFiles)) for i in s.inputs.values())
+        if t is not None and t.num_rows and not entry_only and (not table_emptied or set(ids) & set(t.column_names)):
             problems.append(f"its table has {t.num_rows} rows (of {[c for c in ids if c in t.column_names] or 'nothing'})")
         aligned = any(schemas.DATASETS[o].aligned_with for o in s.outputs
                       if schemas.DATASETS[o].format == "zarr")

@@ -9,7 +9,7 @@ import yaml
 
 from graspforge.pipeline.catalog import Catalog, CatalogError, read_catalog, validate_catalog
 
-from tests.helpers import BUNDLED, write_catalog, ycb
+from tests.helpers import BUNDLED, REPO, write_catalog, ycb
 
 
 def _write(folder: Path, cat: dict) -> Path:
@@ -293,3 +293,62 @@ def test_npy_takes_only_K_from_a_camera_file(tmp_path):
     (e,) = read_catalog(_write(tmp_path, {"sources": sources})).frames
     cap = dict(e.capture)
     assert cap["K"][0] == 616.37 and "depth_units_per_meter" not in cap  # float metres stay metres
+
+
+def _category_catalog(tmp_path: Path, rows: str, **scene) -> Path:
+    p = write_catalog(tmp_path, {"005_tomato_soup_can": ycb("005_tomato_soup_can"),
+                                 "011_banana": ycb("011_banana"), "055_baseball": ycb("055_baseball")})
+    cat = yaml.safe_load(p.read_text())
+    (tmp_path / "categories.csv").write_text(rows)
+    cat["sources"]["test"]["categories"] = "categories.csv"
+    if scene:
+        cat["sources"]["scenes"] = {"kind": "rendered_scenes", "meshes": "test", **scene}
+    p.write_text(yaml.safe_dump(cat))
+    return p
+
+
+def test_categories_table_gives_each_mesh_its_category_and_material(tmp_path):
+    p = _category_catalog(tmp_path, "object,category,material\n005_tomato_soup_can,can,metal\n011_banana,fruit,\n")
+    by_id = read_catalog(p).entries_by_id()
+    assert (by_id["005_tomato_soup_can"].category, by_id["005_tomato_soup_can"].material) == ("can", "metal")
+    assert (by_id["011_banana"].category, by_id["011_banana"].material) == ("fruit", None)
+    assert (by_id["055_baseball"].category, by_id["055_baseball"].material) == (None, None)  # not listed
+
+
+@pytest.mark.parametrize("rows, said", [
+    ("object,kind\na,b\n", "needs columns object,category"),
+    ("object,category\n011_banana,\n", "must not be empty"),
+    ("object,category\n011_banana,fruit\n011_banana,food\n", "listed twice"),
+])
+def test_bad_categories_tables_are_refused_with_the_line(tmp_path, rows, said):
+    problems = validate_catalog(_category_catalog(tmp_path, rows)).problems
+    assert any(said in str(q) for q in problems), problems
+
+
+def test_the_bundled_ycb_category_table_covers_every_shared_scan_with_two_per_category():
+    import csv
+    from collections import Counter
+
+    rows = list(csv.DictReader(open(BUNDLED / "categories" / "ycb.csv")))
+    scans = {p.parent.name for p in (REPO.parent / "shared" / "data" / "meshes" / "ycb").glob("*/textured.obj")}
+    assert {r["object"] for r in rows} == scans and len(rows) == len(scans)
+    assert min(Counter(r["category"] for r in rows).values()) >= 2
+
+
+def test_cycle_draw_shows_every_object_equally_often_in_id_order(tmp_path):
+    from graspforge.pipeline.plan import scene_entries
+
+    p = _category_catalog(tmp_path, "object,category\n", scenes=7, draw="cycle",
+                          render={"objects_per_scene": [1, 1]})
+    spec = read_catalog(p)
+    ids = sorted(e.entry_id for e in spec.meshes)
+    got = [e.object_ids for e in scene_entries(spec.scene_sources[0], ids, seed=0)]
+    assert got == [(ids[i % 3],) for i in range(7)]
+    # the random draw (the default) differs from the cycle somewhere
+    import dataclasses
+
+    rnd = [e.object_ids for e in scene_entries(dataclasses.replace(spec.scene_sources[0], draw="random"),
+                                               ids, seed=0)]
+    assert rnd != got and all(len(o) == 1 for o in rnd)
+    bad = _category_catalog(tmp_path / "b", "object,category\n", scenes=2, draw="shuffle")
+    assert any("draw must be one of" in str(q) for q in validate_catalog(bad).problems)
