@@ -90,6 +90,8 @@ PARAMS = {
     "forest": {"n_trees": 8, "trees_per_task": 4, "n_folds": 3, "ablations": [],
                "baselines": ["logistic"]},
     "evaluation": {"n_resamples": 50},
+    "rectangle_forest": {"n_trees": 4, "n_folds": 2, "beta_sweep": [0.5], "omega_sweep": [],
+                         "trees_sweep": [2], "subsets": ["rgb"], "n_resamples": 100},
     # the physics check is off by default: on here, so its stages' contracts run the real path
     "convex_parts": {"enabled": True},
     "grasp_sim": {"n_per_object": 2},

@@ -178,7 +178,26 @@ def test_no_known_object_is_a_clear_bad_input():
 
 @pytest.mark.parametrize("bad", [dict(n_folds=1), dict(splits=("pixel",)), dict(beta=1.5),
                                  dict(trees_sweep=(500,)), dict(subsets=("thermal",)),
-                                 dict(omega_sweep=(2.0,)), dict(n_resamples=10)])
+                                 dict(omega_sweep=(2.0,)), dict(n_resamples=10),
+                                 dict(tip_depth_m=0.05)])
 def test_bad_params_are_refused(bad):
     with pytest.raises(ValueError):
         rf.RectangleForestParams(**bad)
+
+
+def test_selective_candidates_must_lie_on_their_object_and_prefer_free_jaws():
+    """A hand-built obstacle crop: the object (depth 0.50 m) fills the centre, a wall 2 cm
+    taller (0.48 m) stands 3.5 cm beside its right edge. A rectangle across the object toward the wall gets a
+    small free space, the one turned 90° a free one, a rectangle beside the object is refused."""
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    cell, origin = 2.0, np.array([256.0, 176.0])  # 64 x 64 cells of 2 px: x 256..384, y 176..304
+    crop = np.full((64, 64), np.nan, dtype=np.float32)
+    crop[22:42, 22:42] = 0.50                      # the object: x 300..340, y 220..260 (4 cm wide)
+    crop[:, 52:56] = 0.48                          # a wall at x 360..368 (3.5 cm right of the object)
+    params = rf.RectangleForestParams()
+    rects = np.array([[320.0, 240.0, 0.0, 20.0, 60.0],          # closes along x: right jaw faces the wall
+                      [320.0, 240.0, np.pi / 2, 20.0, 60.0],    # closes along y: open space
+                      [280.0, 200.0, np.pi / 2, 20.0, 60.0]])   # beside the object
+    score, on_object = rf._free_space_scores(rects, 0.50, (crop, origin, cell), K, params)
+    assert on_object.tolist() == [True, True, False]
+    assert score[1] == pytest.approx(1.0) and score[0] < 0.5

@@ -28,7 +28,9 @@ out of fold:
    variant; :mod:`graspforge.stages.models.cascade`): ``surfel_only`` (mean surfel posterior,
    mean surfel rectangle), ``object_only``, ``fused`` (β-weighted), ``fused_mode`` (the fused
    rectangle built from the trees' mixture modes), ``selective`` (G5: the most free of fused,
-   object, surfel-mean and each surfel's rectangle). Baselines under the same split:
+   object, surfel-mean and each surfel's rectangle whose centre lies on the object: the
+   obstacle crop's surface there within 4 cm of the object's median depth). Baselines under
+   the same split:
    ``rect_regressor`` (scikit-learn's multi-output random forest on the object rows'
    features, top-1 hypothesis as ``object_only``) and, on the image split, ``scene_forest``
    (the scene forest's out-of-fold best candidate per frame, when that stage ran).
@@ -97,6 +99,9 @@ class RectangleForestParams:
         Fit the scikit-learn rectangle-regressor baseline.
     finger_length_m, finger_width_m : float
         Jaw box of the free-space check (G5), m.
+    tip_depth_m : float
+        How far the fingertips reach beyond the contact line (the Franka hand's 15 mm): the box
+        spans ``[−tip_depth_m, finger_length_m − tip_depth_m]`` along the approach reversed.
     max_angle_deg, min_jaccard : float
         The rectangle metric (G1).
     n_resamples : int
@@ -115,6 +120,7 @@ class RectangleForestParams:
     regressor: bool = True
     finger_length_m: float = 0.045
     finger_width_m: float = 0.02
+    tip_depth_m: float = 0.015
     max_angle_deg: float = 30.0
     min_jaccard: float = 0.25
     n_resamples: int = 2000
@@ -141,6 +147,8 @@ class RectangleForestParams:
                              f"{self.forest.n_trees}] (they are prefixes of the main forests)")
         if not (self.finger_length_m > 0 and self.finger_width_m > 0):
             raise ValueError("finger_length_m and finger_width_m must be > 0")
+        if not 0 <= self.tip_depth_m < self.finger_length_m:
+            raise ValueError("tip_depth_m must lie in [0, finger_length_m)")
         if not 0 < self.max_angle_deg < 90 or not 0 <= self.min_jaccard < 1:
             raise ValueError("max_angle_deg must lie in (0, 90) and min_jaccard in [0, 1)")
         if not self.n_resamples >= 100:
@@ -413,14 +421,28 @@ def _best_match(pred: np.ndarray, corners: np.ndarray, *, max_angle_deg: float, 
     return j if iou[j] > min_jaccard else -1
 
 
-def _free_space_scores(rects: np.ndarray, depth: float, crop, K: np.ndarray | None, params) -> np.ndarray:
-    """r^κ (G5) of candidate rectangles (R, 5) of one hypothesis from its obstacle-depth crop."""
+#: a selective candidate's centre must lie on its object: the crop's surface there within this
+#: much of the object's median depth, m (a rectangle beside the object has empty jaw boxes too)
+ON_OBJECT_M = 0.04
+
+
+def _free_space_scores(rects: np.ndarray, depth: float, crop, K: np.ndarray | None, params
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """r^κ (G5) of candidate rectangles (R, 5) of one hypothesis from its obstacle-depth crop,
+    and whether each centre lies on the object (see :data:`ON_OBJECT_M`)."""
+    n = rects.shape[0]
     if crop is None or K is None:
-        return np.ones(rects.shape[0])
+        return np.ones(n), np.ones(n, dtype=bool)
     c, origin, cell = crop
+    col = np.floor((rects[:, 0] - origin[0]) / cell).astype(np.int64)
+    row = np.floor((rects[:, 1] - origin[1]) / cell).astype(np.int64)
+    inside = (row >= 0) & (row < c.shape[0]) & (col >= 0) & (col < c.shape[1]) & np.isfinite(rects).all(axis=1)
+    z_at = np.full(n, np.nan)
+    z_at[inside] = c[row[inside], col[inside]]
+    on_object = np.isfinite(z_at) & (np.abs(z_at - depth) <= ON_OBJECT_M)
     ii, jj = np.nonzero(np.isfinite(c))
     if ii.size == 0:
-        return np.ones(rects.shape[0])
+        return np.ones(n), on_object
     u = origin[0] + (jj + 0.5) * cell
     v = origin[1] + (ii + 0.5) * cell
     z = c[ii, jj].astype(np.float64)
@@ -432,9 +454,9 @@ def _free_space_scores(rects: np.ndarray, depth: float, crop, K: np.ndarray | No
     out_q /= np.maximum(np.linalg.norm(out_q, axis=1, keepdims=True), 1e-12)
     up = np.tile(np.array([0.0, 0.0, -1.0]), (rects.shape[0], 1))  # toward the camera
     m = rg.free_space(pts, np.concatenate([cp, cq]), np.concatenate([out_p, out_q]), np.concatenate([up, up]),
-                      finger_width_m=params.finger_width_m, finger_length_m=params.finger_length_m)
-    n = rects.shape[0]
-    return rg.selective_score(m[:n], m[n:])
+                      finger_width_m=params.finger_width_m, finger_length_m=params.finger_length_m,
+                      tip_depth_m=params.tip_depth_m)
+    return rg.selective_score(m[:n], m[n:]), on_object
 
 
 # -- the stage ------------------------------------------------------------------------------------
@@ -640,7 +662,12 @@ def _predict_split(d: _Data, split, o_fold, s_fold, frame_fold, forests, by_key,
         settings += [(f"depth={int(x)}", f"depth={int(x)}", None, params.beta) for x in params.depth_sweep]
     H, S = d.objl.X.shape[0], d.surf.X.shape[0]
     out = {}
+    cache = {}  # (forest name, trees) -> predictions: the β sweep only re-fuses them
     for name, setting, n_trees, beta in settings:
+        if (name, n_trees) in cache:
+            p_o, r_o, m_o, p_s, r_s, m_s = cache[(name, n_trees)]
+            _variants(d, frame_fold, params, out, setting, beta, p_o, r_o, m_o, p_s, r_s, m_s)
+            continue
         p_o, r_o, m_o = np.zeros((H, len(d.classes))), np.zeros((H, 5)), np.zeros((H, 5))
         p_s, r_s, m_s = np.zeros((S, len(d.classes))), np.zeros((S, 5)), np.zeros((S, 5))
         for f in range(params.n_folds):
@@ -653,22 +680,27 @@ def _predict_split(d: _Data, split, o_fold, s_fold, frame_fold, forests, by_key,
                 p_s[rs], r_s[rs], m_s[rs] = _predict_level(forests[by_key[(name, split, f, "surfel")]], d.surf,
                                                            rs, np.arange(d.surf.X.shape[1]), n_trees,
                                                            mode=setting == "")
-        fused_p, surf_p = cascade.fuse_posteriors(p_o, p_s, d.surf.parent, beta)
-        surf_r, fused_r = cascade.fuse_rectangles(r_o, r_s, d.surf.parent, beta)
-        _, fused_m = cascade.fuse_rectangles(m_o, m_s, d.surf.parent, beta)
-        variants = {"surfel_only": (np.nan_to_num(surf_p, nan=-1.0), surf_r),
-                    "object_only": (p_o, r_o), "fused": (fused_p, fused_r), "fused_mode": (fused_p, fused_m)}
-        if setting != "":
-            variants = {"fused": variants["fused"]}
-        for variant, (post, rects) in variants.items():
-            out[(variant, setting)] = _score_frames(d, frame_fold, post, rects, params)
-        if setting == "":
-            sel = _selective(d, fused_r, r_o, surf_r, r_s, params)
-            out[("selective", "")] = _score_frames(d, frame_fold, fused_p, sel, params)
-            if params.regressor:
-                out[("rect_regressor", "")] = _score_frames(d, frame_fold, p_o,
-                                                            _regressor(d, o_fold, params), params)
+        cache[(name, n_trees)] = (p_o, r_o, m_o, p_s, r_s, m_s)
+        _variants(d, frame_fold, params, out, setting, beta, p_o, r_o, m_o, p_s, r_s, m_s)
+        if setting == "" and params.regressor:
+            out[("rect_regressor", "")] = _score_frames(d, frame_fold, p_o, _regressor(d, o_fold, params), params)
     return out
+
+
+def _variants(d: _Data, frame_fold, params, out: dict, setting: str, beta: float, p_o, r_o, m_o, p_s, r_s, m_s):
+    """Score the variants of one setting from the levels' predictions (fused with ``beta``)."""
+    fused_p, surf_p = cascade.fuse_posteriors(p_o, p_s, d.surf.parent, beta)
+    surf_r, fused_r = cascade.fuse_rectangles(r_o, r_s, d.surf.parent, beta)
+    if setting != "":
+        out[("fused", setting)] = _score_frames(d, frame_fold, fused_p, fused_r, params)
+        return
+    _, fused_m = cascade.fuse_rectangles(m_o, m_s, d.surf.parent, beta)
+    variants = {"surfel_only": (np.nan_to_num(surf_p, nan=-1.0), surf_r),
+                "object_only": (p_o, r_o), "fused": (fused_p, fused_r), "fused_mode": (fused_p, fused_m)}
+    for variant, (post, rects) in variants.items():
+        out[(variant, setting)] = _score_frames(d, frame_fold, post, rects, params)
+    sel = _selective(d, fused_r, r_o, surf_r, r_s, params)
+    out[("selective", "")] = _score_frames(d, frame_fold, fused_p, sel, params)
 
 
 def _selective(d: _Data, fused_r, r_o, surf_r, r_s, params) -> np.ndarray:
@@ -678,8 +710,9 @@ def _selective(d: _Data, fused_r, r_o, surf_r, r_s, params) -> np.ndarray:
         mine = r_s[d.surf.parent == h]
         cand = np.concatenate([fused_r[h:h + 1], r_o[h:h + 1], surf_r[h:h + 1], mine])
         K = d.K.get(int(d.objl.frame[h]))
-        score = _free_space_scores(cand, float(d.depth[h]), d.crops[h], K, params)
-        out[h] = cand[cascade.choose_selective(score[None])[0]]
+        score, on_object = _free_space_scores(cand, float(d.depth[h]), d.crops[h], K, params)
+        on_object[0] = True  # the fused rectangle is the fallback
+        out[h] = cand[cascade.choose_selective(score[None], on_object[None])[0]]
     return out
 
 
@@ -835,7 +868,7 @@ def _declare():
                          "seed": Seed(), "split_seed": Seed("outer-splits"), "map": MapInput()},
                  outputs=("rectangle_predictions", "rectangle_metrics", "rectangle_comparisons",
                           "rectangle_model"),
-                 params=RectangleForestParams, version=1, load=load_artifact,
+                 params=RectangleForestParams, version=2, load=load_artifact,
                  description="cascaded surfel + object forests of grasp rectangles, fused and selective, "
                              "out of fold (METHODS G3-G5)")
 
