@@ -558,11 +558,11 @@ def run(regions: pa.Table, rectangles: pa.Table, candidate_labels: pa.Table, cat
                 results[("scene_forest", "")], info["scene_forest_fold_agreement"] = got
         # rectangle accuracy and physical check per variant and setting
         acc = {}
+        has_truth = np.asarray([frame_fold[f] >= 0 and d.truth.get(f, np.zeros((0,))).shape[0] > 0
+                                for f in range(nF)])
         for (variant, setting), res in sorted(results.items()):
             correct, feas, matched, rect_top, hyp_top = res
             tag = f"{split}/{variant}/{setting}"
-            has_truth = np.asarray([frame_fold[f] >= 0 and d.truth.get(f, np.zeros((0,))).shape[0] > 0
-                                    for f in range(nF)])
             vals = np.where(has_truth, correct.astype(float), np.nan)
             acc[(variant, setting)] = vals
             # the physical check counts the same frames as the accuracy: where a feasible grasp exists
