@@ -54,8 +54,8 @@ def test_run_embedded_cluster_then_query_status_describe(tmp_path):
     assert "dataset stage pfc_forest  up to date (last: skipped)" in s.stdout
     s = gf("status", "--catalog", cat, "--store", store, "--set", "robustness.profile=dexnet2017")
     rows = {line.split()[0]: int(line.split()[-1]) for line in stage_rows(s.stdout)}
-    assert rows == {"objects": 0, "grasps": 0, "robustness": 1, "patches": 0, "patch_pairs": 1,
-                    "convex_parts": 0, "grasp_sim": 0}
+    assert rows == {"objects": 0, "object_categories": 0, "grasps": 0, "robustness": 1, "patches": 0,
+                    "patch_pairs": 1, "convex_parts": 0, "grasp_sim": 0}
     assert "dataset stage pfc_forest  rerun (its inputs change)" in s.stdout
 
     d = gf("catalog", "describe", cat, "patch_pairs", "--store", store)
