@@ -254,6 +254,7 @@ def _physical_and_baselines(met, splits) -> str:
     for s in splits:
         a = acc[acc["split"] == s].set_index("variant")
         mine = a.loc[[v for v in cascade if v in a.index]]
+        mine = mine[mine["value"].notna()]  # a split without a frame holding a positive: NaN
         if mine.empty:
             continue
         best = mine["value"].idxmax()
@@ -401,7 +402,9 @@ def _sweeps(run, met) -> str:
                         capsize=2, color=colours.get(s, "#555555"), label=f"{s}-wise")
             if is_main.any():
                 ax.plot(x[is_main] + dx, 100 * v[is_main], "s", ms=7, mfc="none", mec="black", mew=1.0)
-            best = int(np.argmax(v))
+            if not np.isfinite(v).any():
+                continue
+            best = int(np.nanargmax(v))
             overl = bool(np.all(lo <= hi[best]) and np.all(hi >= lo[best]))
             notes.append(f"{label.split(' (')[0]}, {s}-wise: {100 * v.min():.1f}–{100 * v.max():.1f} %, best at "
                          f"{x[best]:g}" + ("; every interval overlaps the best one" if overl else

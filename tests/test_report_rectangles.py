@@ -224,3 +224,21 @@ def test_no_section_without_rectangle_datasets(store):
     assert '<section id="rectangles">' not in without and "Grasp rectangles (cascaded forests)" not in without
     assert '<section id="summary">' in without
     assert "Grasp rectangles (cascaded forests)</a>" in store["pages"]["with"]   # in the navigation
+
+
+def test_a_split_without_any_positive_frame_still_renders(store):
+    """A split whose frames hold no positive rectangle has NaN accuracies: the section says so
+    in its numbers and still renders (no section error)."""
+    import numpy as np
+
+    run = store["run"]
+    met = run.table("rectangle_metrics")
+    nan = met.copy()
+    one = nan["split"] == nan["split"].iloc[0]
+    nan.loc[one, ["value", "lo", "hi"]] = np.nan
+    run._cache["rectangle_metrics"] = nan
+    try:
+        html = rectangles_section(run)
+    finally:
+        run._cache["rectangle_metrics"] = met
+    assert "Rectangle accuracy" in html
