@@ -44,7 +44,11 @@ def _catalog(folder):
         "params": {"grasps": {"n_grasps": 40}, "candidates": {"n_candidates": 24},
                    "replicas": {"n_replicas": 2}, "forest": FOREST, "pfc_forest": PFC,
                    "screening": SCREEN,
-                   "evaluation": {"n_resamples": 200}},
+                   "evaluation": {"n_resamples": 200},
+                   # the rectangle forests on this small catalog: few trees, one point per sweep
+                   "rectangle_forest": {"forest": {"n_trees": 6}, "n_folds": 3, "beta_sweep": [0.5],
+                                        "omega_sweep": [0.3], "trees_sweep": [3], "subsets": ["rgb"],
+                                        "n_resamples": 200}},
     }
     path = folder / "catalog.yaml"
     path.write_text(yaml.safe_dump(cat, sort_keys=False))

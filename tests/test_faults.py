@@ -233,8 +233,10 @@ def _assert_workers_left(cluster: dict, n_workers: int, nanny: bool) -> None:
 
 # the scene-model stages: a small rendered-scene catalog (4 scans, 8 scenes), the notebooks'
 # trimmed models (no screening variants or forest ablations, few trees)
-# every dataset stage of the scene catalog (grasp_coverage of its meshes, cornell_export of its rendered scenes)
-SCENE_DATASET_STAGES = ["grasp_coverage", "cornell_export", "pfc_forest", "screening", "forest", "evaluation"]
+# every dataset stage of the scene catalog (grasp_coverage of its meshes, cornell_export and
+# rectangle_forest of its rendered scenes)
+SCENE_DATASET_STAGES = ["grasp_coverage", "cornell_export", "pfc_forest", "screening", "forest", "evaluation",
+                        "rectangle_forest"]
 
 
 @pytest.fixture(scope="module")

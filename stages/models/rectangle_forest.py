@@ -434,9 +434,11 @@ def _free_space_scores(rects: np.ndarray, depth: float, crop, K: np.ndarray | No
     if crop is None or K is None:
         return np.ones(n), np.ones(n, dtype=bool)
     c, origin, cell = crop
-    col = np.floor((rects[:, 0] - origin[0]) / cell).astype(np.int64)
-    row = np.floor((rects[:, 1] - origin[1]) / cell).astype(np.int64)
-    inside = (row >= 0) & (row < c.shape[0]) & (col >= 0) & (col < c.shape[1]) & np.isfinite(rects).all(axis=1)
+    fin = np.isfinite(rects).all(axis=1)
+    safe = np.where(fin[:, None], rects, 0.0)  # a rectangle-less candidate: never on the object
+    col = np.floor((safe[:, 0] - origin[0]) / cell).astype(np.int64)
+    row = np.floor((safe[:, 1] - origin[1]) / cell).astype(np.int64)
+    inside = (row >= 0) & (row < c.shape[0]) & (col >= 0) & (col < c.shape[1]) & fin
     z_at = np.full(n, np.nan)
     z_at[inside] = c[row[inside], col[inside]]
     on_object = np.isfinite(z_at) & (np.abs(z_at - depth) <= ON_OBJECT_M)
