@@ -41,7 +41,7 @@ def test_every_dataset_is_committed_and_aligned(small):
     store = Store(store_root)
     cur = store.current()["datasets"]
     # the mesh half and the patch-pair regression with its evaluation (no scenes: no scene model)
-    assert set(cur) == {"objects", "grasps", "robustness", "patches", "patch_pairs", "quarantine",
+    assert set(cur) == {"objects", "object_categories", "grasps", "robustness", "patches", "patch_pairs", "quarantine",
                         "grasp_coverage", "pfc_predictions", "metrics", "comparisons", "acceptance",
                         "convex_parts", "grasp_sim"}  # the physics check (A6): off, empty
     assert result.manifest["dataset_stages"]["forest"]["status"] == "skipped"
@@ -134,7 +134,7 @@ def test_editing_adding_removing_meshes_recomputes_only_those(tmp_path, cluster2
     assert dataset_stage_status(plan, store, ch)["pfc_forest"].startswith("rerun")
     r = run(cat, tmp_path / "store", cluster2)
     assert {k: v["computed"] for k, v in r.manifest["stages"].items()} == {
-        "objects": 2, "grasps": 2, "robustness": 2, "patches": 2, "patch_pairs": 2,
+        "objects": 2, "object_categories": 2, "grasps": 2, "robustness": 2, "patches": 2, "patch_pairs": 2,
         "convex_parts": 2, "grasp_sim": 2}  # the physics check is off: empty units, no CoACD
     # the result equals a clean build of the edited catalog
     clean = run(cat, tmp_path / "clean", cluster2)
