@@ -1416,6 +1416,10 @@ def _page(run: _Run) -> str:
         from graspforge.report.rectangles import rectangles_section
 
         sections.append(("rectangles", "Grasp rectangles (cascaded forests)", lambda: rectangles_section(run)))
+    if run.has("transparent_metrics"):  # report/transparent.py (METHODS H, papers/001), imported here likewise
+        from graspforge.report.transparent import transparent_section
+
+        sections.append(("transparent", "Transparent objects (depth confidence)", lambda: transparent_section(run)))
     sections = [(a, f"{i}. {t}", f) for i, (a, t, f) in enumerate(sections, 1)]
     body = "".join(_section(a, t, f) for a, t, f in sections)
     nav = "".join(f'<a href="#{a}">{_e(t)}</a>' for a, t, _ in sections)

@@ -308,7 +308,7 @@ MAT3 = pa.list_(pa.float64(), 9)   # row-major 3x3 matrix
 
 FRAMES = DatasetSpec(
     name="frames",
-    version="1.1",
+    version="1.2",
     format="zarr",
     description="One row per RGB-D frame, real or rendered (METHODS B1); images in frames.zarr/<frame_id>/.",
     schema=pa.schema(
@@ -325,6 +325,7 @@ FRAMES = DatasetSpec(
             ("object_ids", pa.list_(pa.string())),  # rendered: objects in mask order (mask k -> k-1)
             ("object_poses", pa.list_(MAT4)),  # object -> base
             ("reflective", pa.list_(pa.bool_())),
+            ("transparent", pa.list_(pa.bool_())),  # per object, like reflective (METHODS H1)
             # rendered: table_z, bin centre x y, bin inner x y, bin height (0: no bin), bin wall (m),
             # then with a distractor 6 more: kind (1 turntable, 2 robot base), centre x y, size x y,
             # height (m); 7 or 13 numbers; null if unknown
@@ -338,6 +339,9 @@ FRAMES = DatasetSpec(
             ("masks_source", pa.string()),  # render, segmask; null without masks
             ("pose_source", pa.string()),  # declared, support (estimated from the support plane), render
             ("color_resampled", pa.string()),  # "WxH->WxH" when colour was resampled to the depth grid
+            ("has_depth_true", pa.bool_()),  # depth_true holds data (rendered scenes)
+            ("has_completion", pa.bool_()),  # depth_completed, depth_sigma and confidence hold data
+            ("background", pa.string()),  # rendered: table look (patterned, matte, reflective); null: unknown
         ]
     ),
     arrays=(
@@ -346,6 +350,14 @@ FRAMES = DatasetSpec(
         ArraySpec("masks", "int16", ("H", "W"), "0 background, k >= 1 object k-1 (rendered) or segmask instance"),
         ArraySpec("workspace", "uint8", ("H", "W"), "1 inside the workspace"),
         ArraySpec("support", "uint8", ("H", "W"), "1 on the support plane (inliers)"),
+        ArraySpec("depth_true", "float32", ("H", "W"),
+                  "noise-free camera z of the first surface hit, m, NaN miss; NaN-filled unless has_depth_true"),
+        ArraySpec("depth_completed", "float32", ("H", "W"),
+                  "completed depth, m; NaN-filled unless has_completion"),
+        ArraySpec("depth_sigma", "float32", ("H", "W"),
+                  "sigma of the completed depth, m; NaN-filled unless has_completion"),
+        ArraySpec("confidence", "float32", ("H", "W"),
+                  "confidence of the completed depth; NaN-filled unless has_completion"),
     ),
 )
 
@@ -884,6 +896,10 @@ DATASETS: dict[str, DatasetSpec] = {
                         CONVEX_PARTS, GRASP_SIM, OBJECT_CATEGORIES,
                         RECTANGLE_PREDICTIONS, RECTANGLE_METRICS, RECTANGLE_COMPARISONS)
 }
+# the transparent-object system (METHODS H) keeps its specs in a module of its own
+from .transparent import SPECS as _TRANSPARENT_SPECS  # noqa: E402
+
+DATASETS.update({s.name: s for s in _TRANSPARENT_SPECS})
 
 
 def descriptors_schema() -> pa.Schema:

@@ -18,3 +18,11 @@ def cluster1():
 
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=":0") as c:
         yield c.scheduler_address
+
+
+@pytest.fixture(scope="session")
+def transparent_store(tmp_path_factory, cluster2):
+    """The small transparent-object pipeline (tests/transparent_store.py), built once."""
+    from tests.transparent_store import build
+
+    return build(tmp_path_factory.mktemp("transparent"), cluster2)

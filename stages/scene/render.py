@@ -79,6 +79,46 @@ frame* (so it moves with the object): stripes of period 8–40 mm along a hashed
 3-D checker of that period. The table is a two-tone 50 mm checker in the base frame, the bin a
 plain blue-grey, the distractor a plain grey (0.5).
 
+Backgrounds (``background``, or per scene from ``backgrounds``): ``"patterned"`` (default) is
+that checker; ``"matte"`` one plain table albedo (0.57, 0.505, 0.42); ``"reflective"`` a plain
+grey (0.40, 0.41, 0.43) plus a Blinn–Phong highlight ``background_specular · max(0, n·h)^40``
+(``n = +z``, ``h = unit(l − d)`` for the view ray ``d``) in colour, and depth holes on the
+table where the mirror direction of the view ray, ``(dx, dy, −dz)``, is within
+``background_glare_deg`` (6°) of the light (a glare spot: only for high lights, the mirrored
+rays of a straight-down camera are steep), plus random holes with probability
+``background_hole_prob`` (0.01, one uniform (H, W) draw) at table pixels. With ``backgrounds``
+non-empty the entry ``floor(u · len)`` is taken, ``u`` hashed from the scene id (SHA-256, salt
+``"background"``): no generator draw, so the draw order is unchanged. The background used is
+``frame.info["background"]``. Objects seen behind a transparent one get the same table look.
+
+Transparent objects (METHODS H1): an object is transparent when its id is in
+``transparent_objects`` or ``u(object_id) < transparent_fraction`` (hashed like reflectivity,
+with its own salt ``"transparent"``). A transparent pixel is one whose first hit is a face of a
+transparent object; its mask keeps that object's label (ground truth) and ``Frame.depth_true``
+(every rendered frame: the noise-free camera z of the first hit, transparent surfaces
+included, NaN on a miss) keeps that surface's depth. One extra embree cast of just those
+pixels' rays, from the camera, against the scene without the transparent objects gives the
+surface behind (depth ``z_b``, owner, shaded colour). Per transparent pixel, with ``θ`` between
+the ray and the hit face's normal:
+
+- invalid (NaN) with probability ``p0 + (1 − p0)(1 − |cos θ|)^k``;
+- else, with probability ``p_through``, the depth of the surface behind, ``z_b + N(0, σ(z_b)²)``
+  (NaN where the ray behind misses);
+- else its true depth with inflated noise, ``z + N(0, (transparent_noise_scale · σ(z))²)``;
+
+then edge holes, reflective holes and hole-field holes that fell on the pixel stay NaN and the
+depth range applies to the new value. Colour: ``(1 − α)·(shaded colour of the surface
+behind) + α·tint + transparent_specular · max(0, n·h)^40`` (α = ``transparent_alpha``; black
+behind where the ray behind misses), before the colour noise. Defaults (``p0 = 0.2``,
+``k = 1``, ``p_through = 0.375``, ``transparent_noise_scale = 3``), measured over 30 default
+640 × 480 scenes of 3–6 YCB objects (the 18 meshes of ``bench/bench_scenes.py``, every object
+transparent, ``reflective_fraction = 0``, rng seed 0; 0.87 M transparent pixels): 33.4 % of
+the transparent pixels invalid (the model alone: 32.6 %, ``E[(1 − |cos θ|)] = 0.159``; edge
+holes add the rest), 25.2 % see-through (depth within 5 σ of the surface behind). At
+``camera_tilt_deg = 30``: 43.0 % invalid, 21.7 % see-through (more grazing faces). With the
+default ``reflective_fraction = 0.1`` the reflective holes come on top (41.2 % invalid at
+tilt 0).
+
 Sensor model (:func:`add_sensor_noise`), in this order, on the noise-free depth ``z``:
 
 1. edges: a pixel whose 4-neighbour differs by more than ``edge_jump_m`` in clean depth, or is a
@@ -107,10 +147,16 @@ truth: a pixel keeps its mask label where its depth is a hole.
 
 Random draws, in order: light, the stable pose of every object, the placement draws (largest
 footprint first), then the sensor noise, then the colour noise, then (``hole_fraction > 0``
-only) the hole field. The distractor and the tabletop draw nothing. New draws only come after
-the existing ones, and with the new parameters at their defaults (``distractor=None``,
-``bin_height > 0``, ``hole_fraction=0``) nothing is drawn or built differently: the arrays are
-bit-identical to those of the renderer before these parameters existed.
+only) the hole field, then (``"reflective"`` background with ``background_hole_prob > 0``
+only) one uniform (H, W) for the random table holes, then (only when a placed object is
+transparent and has a pixel) three draws over the n transparent pixels in pixel order:
+``random(n)`` (invalid), ``random(n)`` (see-through), ``standard_normal(n)`` (noise). The
+distractor, the tabletop, the background choice and the extra cast draw nothing. New draws
+only come after the existing ones, and with the new parameters at their defaults
+(``distractor=None``, ``bin_height > 0``, ``hole_fraction=0``, no transparent object placed,
+``background="patterned"``, ``backgrounds=()``) nothing is drawn or built differently: the
+arrays are bit-identical to those of the renderer before these parameters existed (the
+``transparent_*`` values then do not matter).
 """
 from __future__ import annotations
 
@@ -145,6 +191,9 @@ __all__ = [
     "scene_layout",
     "object_look",
     "is_reflective",
+    "is_transparent",
+    "scene_background",
+    "BACKGROUNDS",
     "add_depth_holes",
     "distractor_geometry",
     "distractor_mesh",
@@ -153,6 +202,13 @@ __all__ = [
 
 #: Default (footprint size x y, height above the table) of each distractor kind, m.
 DISTRACTOR_DEFAULTS = {"turntable": ((0.24, 0.24), 0.08), "robot_base": ((0.15, 0.15), 0.35)}
+#: Table looks (``RenderParams.background``).
+BACKGROUNDS = ("patterned", "matte", "reflective")
+#: Plain table albedos of the "matte" and "reflective" backgrounds.
+_MATTE_RGB = (0.57, 0.505, 0.42)
+_GLOSSY_RGB = (0.40, 0.41, 0.43)
+#: Blinn–Phong exponent of the specular terms (transparent objects, reflective table).
+_SHININESS = 40.0
 #: Facets around a rendered turntable (the inscribed 64-gon is within 0.15 mm of the circle
 #: of a 0.12 m radius; the collision check of ``candidate_labels`` uses the exact cylinder).
 _TURNTABLE_SECTIONS = 64
@@ -234,6 +290,43 @@ class RenderParams:
     hole_blob_px : float
         σ (pixels) of the Gaussian filter that smooths the white noise of the hole field:
         the blobs' size scale.
+    transparent_objects : tuple of str
+        Ids of objects rendered transparent (METHODS H1; YAML gives a list, stored as a tuple).
+    transparent_fraction : float
+        An object is also transparent when ``u(object_id) < transparent_fraction`` (a uniform
+        number hashed from the id with its own salt, independent of the reflective one).
+    transparent_p0 : float
+        Floor of the invalid probability at a transparent pixel,
+        ``p0 + (1 − p0)(1 − |cos θ|)^k`` (θ: between the view ray and the face normal).
+    transparent_k : float
+        Exponent ``k`` of that probability (> 0).
+    transparent_p_through : float
+        Probability that a valid transparent pixel returns the depth of the first opaque
+        surface behind it (else its own depth with inflated noise).
+    transparent_noise_scale : float
+        Factor on σ(z) at transparent pixels that return their own (true) depth.
+    transparent_tint : (float, float, float)
+        RGB tint in [0, 1] blended into a transparent pixel's colour.
+    transparent_alpha : float
+        Weight of the tint: colour = (1 − α)·(surface behind) + α·tint + specular.
+    transparent_specular : float
+        Weight of the Blinn–Phong specular term (``max(0, n·h)^40``, h the half vector of the
+        light and the view direction) added to a transparent pixel's colour.
+    background : str
+        The table's look: ``"patterned"`` (default: the two-tone 50 mm checker), ``"matte"``
+        (one plain colour) or ``"reflective"`` (plain colour, a specular highlight and depth
+        holes where the view ray's mirror direction is within ``background_glare_deg`` of the
+        light, plus random holes with probability ``background_hole_prob``).
+    backgrounds : tuple of str
+        When non-empty, each scene's background is this tuple's entry chosen by a hash of the
+        scene id (no generator draw); ``background`` is then ignored.
+    background_specular : float
+        Weight of the table's specular highlight (``"reflective"`` only).
+    background_glare_deg : float
+        Angle between the mirrored view ray and the light below which a reflective table
+        pixel is a depth hole, degrees.
+    background_hole_prob : float
+        Probability of a random depth hole at a reflective table pixel.
     """
 
     width: int = 640
@@ -271,6 +364,20 @@ class RenderParams:
     distractor_gap_m: float = 0.02
     hole_fraction: float = 0.0
     hole_blob_px: float = 6.0
+    transparent_objects: tuple[str, ...] = ()
+    transparent_fraction: float = 0.0
+    transparent_p0: float = 0.2
+    transparent_k: float = 1.0
+    transparent_p_through: float = 0.375
+    transparent_noise_scale: float = 3.0
+    transparent_tint: tuple[float, float, float] = (0.80, 0.90, 0.95)
+    transparent_alpha: float = 0.3
+    transparent_specular: float = 0.5
+    background: str = "patterned"
+    backgrounds: tuple[str, ...] = ()
+    background_specular: float = 0.6
+    background_glare_deg: float = 6.0
+    background_hole_prob: float = 0.01
 
     def __post_init__(self) -> None:
         # YAML gives lists: store tuples of floats / ints (hashable, frozen).
@@ -304,6 +411,32 @@ class RenderParams:
             raise ValueError(f"hole_fraction must be in [0, 1), got {self.hole_fraction!r}")
         if not self.hole_blob_px > 0:
             raise ValueError(f"hole_blob_px must be > 0, got {self.hole_blob_px!r}")
+        ids = self.transparent_objects
+        ids = (ids,) if isinstance(ids, str) else tuple(str(x) for x in ids)
+        object.__setattr__(self, "transparent_objects", ids)
+        for k in ("transparent_fraction", "transparent_p0", "transparent_p_through",
+                  "transparent_alpha", "background_hole_prob"):
+            if not 0.0 <= getattr(self, k) <= 1.0:
+                raise ValueError(f"{k} must be in [0, 1], got {getattr(self, k)!r}")
+        if not self.transparent_k > 0:
+            raise ValueError(f"transparent_k must be > 0, got {self.transparent_k!r}")
+        for k in ("transparent_noise_scale", "transparent_specular", "background_specular"):
+            if not getattr(self, k) >= 0:
+                raise ValueError(f"{k} must be >= 0, got {getattr(self, k)!r}")
+        if not 0.0 <= self.background_glare_deg <= 90.0:
+            raise ValueError(f"background_glare_deg must be in [0, 90], got "
+                             f"{self.background_glare_deg!r}")
+        tint = tuple(float(x) for x in self.transparent_tint)
+        if len(tint) != 3 or not all(0.0 <= x <= 1.0 for x in tint):
+            raise ValueError(f"transparent_tint must be 3 numbers in [0, 1], got "
+                             f"{self.transparent_tint!r}")
+        object.__setattr__(self, "transparent_tint", tint)
+        bgs = self.backgrounds
+        bgs = (bgs,) if isinstance(bgs, str) else tuple(str(x) for x in bgs)
+        for b in (self.background, *bgs):
+            if b not in BACKGROUNDS:
+                raise ValueError(f"background must be one of {BACKGROUNDS}, got {b!r}")
+        object.__setattr__(self, "backgrounds", bgs)
         if self.distractor is None:
             return
         if self.distractor not in DISTRACTOR_DEFAULTS:
@@ -479,6 +612,26 @@ def _digest(object_id: str, salt: str) -> np.ndarray:
 def is_reflective(object_id: str, fraction: float) -> bool:
     """Whether the object is rendered reflective: ``u(object_id) < fraction`` (hashed, stable)."""
     return bool(_digest(object_id, "reflective")[0] < fraction)
+
+
+def is_transparent(object_id: str, params: RenderParams) -> bool:
+    """Whether the object is rendered transparent: listed in ``params.transparent_objects``, or
+    ``u(object_id) < params.transparent_fraction`` (hashed with the salt ``"transparent"``,
+    independent of :func:`is_reflective`'s)."""
+    if object_id in params.transparent_objects:
+        return True
+    return bool(params.transparent_fraction > 0
+                and _digest(object_id, "transparent")[0] < params.transparent_fraction)
+
+
+def scene_background(scene_id: str, params: RenderParams) -> str:
+    """The table look of a scene: ``params.background``, or with ``params.backgrounds``
+    non-empty the entry ``floor(u · len)`` with ``u`` hashed from the scene id (salt
+    ``"background"``; no generator draw)."""
+    if not params.backgrounds:
+        return params.background
+    u = _digest(scene_id, "background")[0]
+    return params.backgrounds[min(int(u * len(params.backgrounds)), len(params.backgrounds) - 1)]
 
 
 def _hsv_to_rgb(h: float, s: float, v: float) -> np.ndarray:
@@ -808,11 +961,15 @@ def _table_quad(params: RenderParams) -> tuple[np.ndarray, np.ndarray]:
 _BIN, _TABLE, _DISTRACTOR = -1, -2, -3
 
 
-def _build_scene(placed, params: RenderParams):
-    """Combined geometry: embree scene, face tables and per-face owner (k ≥ 1 object)."""
+def _build_scene(placed, params: RenderParams, skip=()):
+    """Combined geometry: embree scene, face tables and per-face owner (k ≥ 1 object).
+
+    ``skip``: labels k of placed objects to leave out (the others keep their label)."""
     verts, faces, normals, owner = [], [], [], []
     off = 0
     for k, (_, mesh, pose) in enumerate(placed, start=1):
+        if k in skip:
+            continue
         R, t = pose[:3, :3], pose[:3, 3]
         v = np.asarray(mesh.vertices, dtype=np.float64) @ R.T + t
         verts.append(v)
@@ -856,7 +1013,7 @@ def _light(params: RenderParams, rng: np.random.Generator) -> np.ndarray:
 
 
 def _shade(tri, t, d, nrm, label, placed, params: RenderParams, light: np.ndarray,
-           c: np.ndarray):
+           c: np.ndarray, background: str = "patterned"):
     """Float RGB in [0, 1] of every pixel (flat shading, procedural albedo), (H·W, 3)."""
     n = len(tri)
     hit = tri >= 0
@@ -871,8 +1028,11 @@ def _shade(tri, t, d, nrm, label, placed, params: RenderParams, light: np.ndarra
     albedo = np.zeros((n, 3))
     # table: two-tone 50 mm checker in the base frame
     tab = label == _TABLE
-    chk = (np.floor(px[tab] / 0.05) + np.floor(py[tab] / 0.05)).astype(np.int64) & 1
-    albedo[tab] = np.where(chk[:, None] == 1, [0.62, 0.55, 0.46], [0.52, 0.46, 0.38])
+    if background == "patterned":
+        chk = (np.floor(px[tab] / 0.05) + np.floor(py[tab] / 0.05)).astype(np.int64) & 1
+        albedo[tab] = np.where(chk[:, None] == 1, [0.62, 0.55, 0.46], [0.52, 0.46, 0.38])
+    else:
+        albedo[tab] = _MATTE_RGB if background == "matte" else _GLOSSY_RGB
     albedo[label == _BIN] = [0.35, 0.42, 0.55]
     albedo[label == _DISTRACTOR] = [0.5, 0.5, 0.5]
     for k, (oid, _, pose) in enumerate(placed, start=1):
@@ -888,6 +1048,31 @@ def _shade(tri, t, d, nrm, label, placed, params: RenderParams, light: np.ndarra
             f = np.floor(q / look["period"]).astype(np.int64).sum(axis=1) & 1
         albedo[sel] = np.where(f[:, None] == 1, look["color_b"], look["color_a"])
     return albedo * np.where(hit, shade, 0.0)[:, None]
+
+
+def _specular(nrm, d, light: np.ndarray) -> np.ndarray:
+    """Blinn–Phong term ``max(0, n·h)^_SHININESS`` of flat faces (normal components ``nrm``,
+    turned toward the camera) seen along unit directions ``d``; ``h = unit(l − d)``."""
+    hx, hy, hz = light[0] - d[0], light[1] - d[1], light[2] - d[2]
+    hn = np.sqrt(hx * hx + hy * hy + hz * hz)
+    hn[hn == 0] = 1.0
+    nd = nrm[0] * d[0] + nrm[1] * d[1] + nrm[2] * d[2]
+    sgn = np.where(nd > 0, -1.0, 1.0)
+    nh = sgn * (nrm[0] * hx + nrm[1] * hy + nrm[2] * hz) / hn
+    return np.maximum(nh, 0.0) ** _SHININESS
+
+
+def _table_gloss(d, label, light: np.ndarray, params: RenderParams):
+    """Specular term (weighted) and glare holes of a reflective table at the pixels of
+    ``label == _TABLE``: the table normal is +z, the mirror direction of a ray ``d`` is
+    ``(dx, dy, −dz)``; glare where its angle to the light is below ``background_glare_deg``."""
+    tab = label == _TABLE
+    n = len(label)
+    spec = params.background_specular * _specular(
+        (np.zeros(n), np.zeros(n), np.ones(n)), d, light)
+    cosm = d[0] * light[0] + d[1] * light[1] - d[2] * light[2]
+    glare = cosm >= math.cos(math.radians(params.background_glare_deg))
+    return np.where(tab, spec, 0.0), tab & glare
 
 
 def _edge_pixels(depth: np.ndarray, jump: float) -> np.ndarray:
@@ -929,6 +1114,21 @@ def add_sensor_noise(depth: np.ndarray, *, reflective: np.ndarray | None, params
     float32 (H, W)
         Noisy depth, m, NaN = invalid.
     """
+    out, holes = _sensor_noise(depth, reflective=reflective, params=params, rng=rng)
+    out[holes | _out_of_range(out, params)] = np.nan
+    return out.astype(np.float32)
+
+
+def _out_of_range(z: np.ndarray, params: RenderParams) -> np.ndarray:
+    """Depths outside ``depth_range_m`` (NaN included)."""
+    lo, hi = params.depth_range_m
+    with np.errstate(invalid="ignore"):
+        return ~((z >= lo) & (z <= hi))
+
+
+def _sensor_noise(depth, *, reflective, params: RenderParams, rng: np.random.Generator):
+    """:func:`add_sensor_noise` before the holes are set: the noisy float64 depth and the
+    edge and reflective holes (the range test is left to the caller)."""
     z = np.asarray(depth, dtype=np.float64)
     edges = _edge_pixels(z, float(params.edge_jump_m)) if params.edge_hole_prob > 0 else None
     out = z.copy()
@@ -940,11 +1140,7 @@ def add_sensor_noise(depth: np.ndarray, *, reflective: np.ndarray | None, params
         holes |= edges & (rng.random(z.shape) < params.edge_hole_prob)
     if reflective is not None and params.reflective_hole_prob > 0 and reflective.any():
         holes |= reflective & (rng.random(z.shape) < params.reflective_hole_prob)
-    lo, hi = params.depth_range_m
-    with np.errstate(invalid="ignore"):
-        holes |= ~((out >= lo) & (out <= hi))
-    out[holes] = np.nan
-    return out.astype(np.float32)
+    return out, holes
 
 
 def add_depth_holes(depth: np.ndarray, *, params: RenderParams,
@@ -1019,7 +1215,9 @@ def render_scene(meshes: dict[str, trimesh.Trimesh], *, scene_id: str, params: R
         (H, W), k ≥ 1 for ``objects[k − 1]`` (placed objects only: an object that does not fit
         is dropped), 0 for bin, table, distractor and misses; ``objects`` with poses object →
         base (the distractor is not an object); ``layout`` (with the distractor);
-        ``cam_to_base``; ``K``.
+        ``cam_to_base``; ``K``; ``depth_true`` float32 (H, W), the noise-free depth of the
+        first hit (transparent surfaces included); ``info["background"]``, the table look;
+        ``SceneObject.transparent``.
 
     Raises
     ------
@@ -1030,7 +1228,9 @@ def render_scene(meshes: dict[str, trimesh.Trimesh], *, scene_id: str, params: R
     t0 = time.perf_counter()
     K = params.K
     cam = camera_pose(params)
+    c = cam[:3, 3]
     w, h = int(params.width), int(params.height)
+    bg = scene_background(scene_id, params)
     light = _light(params, rng)
     placed = _place_objects(meshes, params, rng, poses)
     t1 = time.perf_counter()
@@ -1042,14 +1242,31 @@ def render_scene(meshes: dict[str, trimesh.Trimesh], *, scene_id: str, params: R
     t3 = time.perf_counter()
     tm["cast"] = t3 - t2
     label = np.where(tri >= 0, owner[np.maximum(tri, 0)], 0).astype(np.int16)
-    rgb = _shade(tri, t, d, nrm, label, placed, params, light, cam[:3, 3])
+    rgb = _shade(tri, t, d, nrm, label, placed, params, light, c, background=bg)
+    glare = None
+    if bg == "reflective":
+        spec, glare = _table_gloss(d, label, light, params)
+        rgb += spec[:, None]
+    # transparent objects: the surface behind (one cast without them), then the colour blend
+    trans_ids = [k for k, (oid, _, _) in enumerate(placed, start=1) if is_transparent(oid, params)]
+    tsel = (np.flatnonzero(np.isin(label, trans_ids)) if trans_ids
+            else np.zeros(0, dtype=np.int64))
+    behind = None
+    if len(tsel):
+        behind = _behind(placed, trans_ids, tsel, d, nrm, cam, params, light, bg)
+        a = float(params.transparent_alpha)
+        rgb[tsel] = ((1.0 - a) * behind["rgb"] + a * np.asarray(params.transparent_tint)
+                     + params.transparent_specular * behind["spec"][:, None])
     t4 = time.perf_counter()
     tm["shade"] = t4 - t3
     refl_ids = [k for k, (oid, _, _) in enumerate(placed, start=1)
                 if is_reflective(oid, params.reflective_fraction)]
     masks = np.maximum(label, 0).reshape(h, w)
     reflective = np.isin(masks, refl_ids) if refl_ids else None
-    noisy = add_sensor_noise(depth.reshape(h, w), reflective=reflective, params=params, rng=rng)
+    zt = depth.reshape(h, w)
+    noisy, sensor_holes = _sensor_noise(zt, reflective=reflective, params=params, rng=rng)
+    noisy[sensor_holes | _out_of_range(noisy, params)] = np.nan
+    noisy = noisy.astype(np.float32)
     rgb = rgb.astype(np.float32)
     rgb *= np.float32(255.0)
     if params.color_noise > 0:
@@ -1059,11 +1276,78 @@ def render_scene(meshes: dict[str, trimesh.Trimesh], *, scene_id: str, params: R
     np.rint(rgb, out=rgb)
     np.clip(rgb, 0, 255, out=rgb)
     color = rgb.astype(np.uint8).reshape(h, w, 3)
-    noisy = add_depth_holes(noisy, params=params, rng=rng)  # last: draws after the colour noise
+    before = noisy
+    noisy = add_depth_holes(noisy, params=params, rng=rng)  # draws after the colour noise
+    # new draws only after every draw above
+    if bg == "reflective":
+        holes = glare.reshape(h, w)
+        if params.background_hole_prob > 0:
+            holes = holes | ((masks == 0) & (label.reshape(h, w) == _TABLE)
+                             & (rng.random((h, w)) < params.background_hole_prob))
+        noisy[holes] = np.nan
+    if len(tsel):
+        earlier = (sensor_holes.reshape(-1)[tsel]
+                   | (np.isfinite(before.reshape(-1)[tsel]) & np.isnan(noisy.reshape(-1)[tsel])))
+        noisy.reshape(-1)[tsel] = _transparent_depth(depth[tsel], behind, earlier, params, rng)
     tm["noise"] = time.perf_counter() - t4
     if timings is not None:
         timings.update(tm)
-    objects = [SceneObject(oid, pose, is_reflective(oid, params.reflective_fraction))
+    objects = [SceneObject(oid, pose, is_reflective(oid, params.reflective_fraction),
+                           is_transparent(oid, params))
                for oid, _, pose in placed]
     return Frame(frame_id=scene_id, color=color, depth=noisy, K=K, cam_to_base=cam,
-                 masks=masks.astype(np.int16), objects=objects, layout=scene_layout(params))
+                 masks=masks.astype(np.int16), objects=objects, layout=scene_layout(params),
+                 info={"background": bg}, depth_true=zt.astype(np.float32))
+
+
+def _behind(placed, trans_ids, tsel, d, nrm, cam, params: RenderParams, light, bg) -> dict:
+    """What the pixels ``tsel`` (first hit on a transparent object) see behind it: one embree
+    cast of their rays against the scene without the transparent objects.
+
+    Returns a dict of float64 arrays over ``tsel``: ``depth`` (camera z of the surface behind,
+    NaN where the ray then misses), ``label`` (its owner code, 0 for a miss), ``rgb`` (its
+    shaded colour, (n, 3)), ``spec`` (the specular term of the transparent face) and ``cos``
+    (``|cos θ|`` between the ray and the transparent face's normal)."""
+    isect_b, tab_b, owner_b = _build_scene(placed, params, skip=set(trans_ids))
+    c = cam[:3, 3]
+    ds = tuple(np.ascontiguousarray(x[tsel]) for x in d)
+    n = len(tsel)
+    o = tuple(np.broadcast_to(c[i], (n,)) for i in range(3))
+    tri_b = np.asarray(first_hit_faces(isect_b, o, ds), dtype=np.int64)
+    t_b, _, nrm_b = hit_distance(tab_b, tri_b, o, ds)
+    miss = (tri_b < 0) | ~np.isfinite(t_b) | (t_b <= 0)
+    tri_b[miss] = -1
+    t_b[miss] = np.nan
+    axis = cam[:3, 2]
+    dz = ds[0] * axis[0] + ds[1] * axis[1] + ds[2] * axis[2]
+    label_b = np.where(tri_b >= 0, owner_b[np.maximum(tri_b, 0)], 0).astype(np.int16)
+    rgb_b = _shade(tri_b, t_b, ds, nrm_b, label_b, placed, params, light, c, background=bg)
+    if bg == "reflective":
+        rgb_b += _table_gloss(ds, label_b, light, params)[0][:, None]
+    nt = tuple(x[tsel] for x in nrm)
+    cos = np.abs(nt[0] * ds[0] + nt[1] * ds[1] + nt[2] * ds[2])
+    return {"depth": t_b * dz, "label": label_b, "rgb": rgb_b, "spec": _specular(nt, ds, light),
+            "cos": np.minimum(cos, 1.0)}
+
+
+def _transparent_depth(z, behind: dict, earlier: np.ndarray, params: RenderParams,
+                       rng: np.random.Generator) -> np.ndarray:
+    """Sensor depth at transparent pixels (module docstring): draws ``rng.random(n)`` (invalid),
+    ``rng.random(n)`` (see-through), ``rng.standard_normal(n)`` (noise), in this order.
+
+    ``z``: true depth of the transparent surface; ``earlier``: pixels already holes (edge,
+    reflective, hole field), kept NaN. Returns float32 (n,)."""
+    n = len(z)
+    u_inv = rng.random(n)
+    u_thr = rng.random(n)
+    g = rng.standard_normal(n)
+    p0, k = float(params.transparent_p0), float(params.transparent_k)
+    p_inv = p0 + (1.0 - p0) * (1.0 - behind["cos"]) ** k
+    zb = behind["depth"]
+    a, b = float(params.noise_a), float(params.noise_b)
+    through = u_thr < params.transparent_p_through
+    sig = np.where(through, a + b * np.square(np.nan_to_num(zb)),
+                   params.transparent_noise_scale * (a + b * np.square(z)))
+    out = np.where(through, zb, z) + sig * g
+    out[(u_inv < p_inv) | earlier | _out_of_range(out, params)] = np.nan
+    return out.astype(np.float32)

@@ -39,11 +39,14 @@ class SceneObject:
         Object frame → base frame.
     reflective : bool
         Rendered with specular holes in depth.
+    transparent : bool
+        Rendered transparent (METHODS H1: depth holes, see-through depth, blended colour).
     """
 
     object_id: str
     pose: np.ndarray
     reflective: bool = False
+    transparent: bool = False
 
 
 @dataclass(frozen=True)
@@ -130,7 +133,14 @@ class Frame:
     info : dict
         Provenance (JSON values): ``workspace_source`` ("auto", "mask", "polygon", "box_px",
         "box", "none"), ``workspace_margin_px`` (the automatic workspace's erosion), ``masks_source`` ("render", "segmask"), ``color_resampled``
-        ("WxH->WxH"), ``pose_source`` ("declared", "support", "render").
+        ("WxH->WxH"), ``pose_source`` ("declared", "support", "render"), ``background``
+        (rendered scenes: the table look, "patterned", "matte", "reflective").
+    depth_true : float32 (H, W) or None
+        Rendered scenes: the noise-free camera z of the first surface hit (transparent
+        surfaces included), m; NaN on a miss. None for real frames.
+    depth_completed, depth_sigma, confidence : float32 (H, W) or None
+        Depth completion (filled by a later stage; carried and recorded here): the completed
+        depth (m), its σ (m) and a confidence per pixel. None until set.
     """
 
     frame_id: str
@@ -145,6 +155,10 @@ class Frame:
     support_plane: np.ndarray | None = None
     support_inliers: np.ndarray | None = None
     info: dict = field(default_factory=dict)
+    depth_true: np.ndarray | None = None
+    depth_completed: np.ndarray | None = None
+    depth_sigma: np.ndarray | None = None
+    confidence: np.ndarray | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -157,7 +171,8 @@ class Frame:
         return Frame(self.frame_id, self.color.copy(), self.depth.copy(), self.K.copy(),
                      self.cam_to_base.copy(), cp(self.masks), list(self.objects), self.layout,
                      cp(self.workspace), cp(self.support_plane), cp(self.support_inliers),
-                     dict(self.info))
+                     dict(self.info), cp(self.depth_true), cp(self.depth_completed),
+                     cp(self.depth_sigma), cp(self.confidence))
 
 
 def layout_to_list(layout: Layout | None) -> list[float] | None:
@@ -184,8 +199,18 @@ def layout_from_list(values) -> Layout | None:
                   distractor=tuple(v[7:13]) if len(v) == 13 else None)
 
 
+#: The float32 (H, W) arrays every frame's record holds (NaN-filled where the field is None).
+_FLOAT_ARRAYS = ("depth_true", "depth_completed", "depth_sigma", "confidence")
+_COMPLETION = ("depth_completed", "depth_sigma", "confidence")
+
+
 def frame_record(frame: Frame, *, source: str, kind: str) -> tuple[dict, dict[str, np.ndarray]]:
-    """A frame as one ``frames`` row (schemas.FRAMES columns) and its arrays."""
+    """A frame as one ``frames`` row (schemas.FRAMES columns) and its arrays.
+
+    Every frame gets the same array names: ``depth_true``, ``depth_completed``,
+    ``depth_sigma`` and ``confidence`` are NaN-filled float32 (H, W) where the field is None;
+    ``has_depth_true`` / ``has_completion`` say which hold data (``has_completion``: all three
+    completion arrays are set; a partial set is written but not restored)."""
     h, w = frame.depth.shape
     row = {
         "frame_id": frame.frame_id, "source": source, "kind": kind, "width": int(w), "height": int(h),
@@ -197,6 +222,7 @@ def frame_record(frame: Frame, *, source: str, kind: str) -> tuple[dict, dict[st
         "object_poses": [[float(x) for x in np.asarray(o.pose, dtype=np.float64).reshape(16)]
                          for o in frame.objects],
         "reflective": [bool(o.reflective) for o in frame.objects],
+        "transparent": [bool(getattr(o, "transparent", False)) for o in frame.objects],
         "layout": layout_to_list(frame.layout),
         "support_plane": (None if frame.support_plane is None
                           else [float(x) for x in np.asarray(frame.support_plane).reshape(4)]),
@@ -208,6 +234,9 @@ def frame_record(frame: Frame, *, source: str, kind: str) -> tuple[dict, dict[st
         "masks_source": frame.info.get("masks_source") if frame.masks is not None else None,
         "pose_source": frame.info.get("pose_source"),
         "color_resampled": frame.info.get("color_resampled"),
+        "has_depth_true": frame.depth_true is not None,
+        "has_completion": all(getattr(frame, k) is not None for k in _COMPLETION),
+        "background": frame.info.get("background"),
     }
     def u8(a):
         return (np.zeros((h, w), np.uint8) if a is None
@@ -218,6 +247,12 @@ def frame_record(frame: Frame, *, source: str, kind: str) -> tuple[dict, dict[st
               "masks": (np.zeros((h, w), np.int16) if frame.masks is None
                         else np.ascontiguousarray(frame.masks, dtype=np.int16)),
               "workspace": u8(frame.workspace), "support": u8(frame.support_inliers)}
+    for k in _FLOAT_ARRAYS:
+        a = getattr(frame, k)
+        if a is not None and np.shape(a) != (h, w):
+            raise ValueError(f"frame {frame.frame_id}: {k} has shape {np.shape(a)}, not {(h, w)}")
+        arrays[k] = (np.full((h, w), np.nan, np.float32) if a is None
+                     else np.ascontiguousarray(a, dtype=np.float32))
     return row, arrays
 
 
@@ -232,11 +267,21 @@ def _share(inliers, depth) -> float | None:
 
 def frame_from_record(row: dict, arrays: dict[str, np.ndarray]) -> Frame:
     """Inverse of :func:`frame_record` (bit-identical arrays)."""
-    objects = [SceneObject(oid, np.asarray(pose, dtype=np.float64).reshape(4, 4), bool(refl))
-               for oid, pose, refl in zip(row["object_ids"], row["object_poses"], row["reflective"])]
+    ids = row["object_ids"]
+    transparent = row.get("transparent")
+    if transparent is None:  # rows written before the column existed
+        transparent = [False] * len(ids)
+    objects = [SceneObject(oid, np.asarray(pose, dtype=np.float64).reshape(4, 4), bool(refl),
+                           bool(tr))
+               for oid, pose, refl, tr in zip(ids, row["object_poses"], row["reflective"],
+                                              transparent)]
     plane = row.get("support_plane")
     info = {k: row[k] for k in ("workspace_source", "workspace_margin_px", "masks_source",
-                                "pose_source", "color_resampled") if row.get(k) is not None}
+                                "pose_source", "color_resampled", "background")
+            if row.get(k) is not None}
+
+    def opt(name, flag):
+        return arrays[name] if row.get(flag) and name in arrays else None
     return Frame(
         frame_id=row["frame_id"], color=arrays["color"], depth=arrays["depth"],
         K=np.asarray(row["K"], dtype=np.float64).reshape(3, 3),
@@ -249,4 +294,8 @@ def frame_from_record(row: dict, arrays: dict[str, np.ndarray]) -> Frame:
         support_inliers=(arrays["support"].astype(bool) if "support" in arrays
                          and plane is not None else None),
         info=info,
+        depth_true=opt("depth_true", "has_depth_true"),
+        depth_completed=opt("depth_completed", "has_completion"),
+        depth_sigma=opt("depth_sigma", "has_completion"),
+        confidence=opt("confidence", "has_completion"),
     )
