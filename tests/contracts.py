@@ -92,6 +92,9 @@ PARAMS = {
     "evaluation": {"n_resamples": 50},
     "rectangle_forest": {"n_trees": 4, "n_folds": 2, "beta_sweep": [0.5], "omega_sweep": [],
                          "trees_sweep": [2], "subsets": ["rgb"], "n_resamples": 100},
+    # the transparent-object sweep and study (off by default): on here, at one missing ratio
+    "depth_sweep": {"enabled": True, "ratios": [0.5]},
+    "transparent_study": {"n_trees": 4, "n_inner_folds": 2, "n_resamples": 100, "target": "any"},
     # the physics check is off by default: on here, so its stages' contracts run the real path
     "convex_parts": {"enabled": True},
     "grasp_sim": {"n_per_object": 2},
@@ -141,7 +144,10 @@ def write_contract_catalog(folder: Path) -> Path:
             "planner": {"kind": "grasps", "path": "user_grasps.parquet"},
             "bin": {"kind": "rendered_scenes", "meshes": "ycb", "scenes": 8,
                     "render": {"objects_per_scene": [3, 4], "width": 320, "height": 240,
-                               "fx": 300.0, "fy": 300.0, "bin_height": 0.05, "pack": False}},
+                               "fx": 300.0, "fy": 300.0, "bin_height": 0.05, "pack": False,
+                               # half the scans clear (METHODS H1), on all three backgrounds
+                               "transparent_fraction": 0.5,
+                               "backgrounds": ["matte", "patterned", "reflective"]}},
             "rs": {"kind": "captures", "format": "npz", "glob": "rs/*.npz", "depth_units": "m"},
         },
         "params": {k: p for k, v in PARAMS.items() if (p := _placed(k, v))},
