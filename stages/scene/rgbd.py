@@ -41,12 +41,26 @@ class SceneObject:
         Rendered with specular holes in depth.
     transparent : bool
         Rendered transparent (METHODS H1: depth holes, see-through depth, blended colour).
+    object_class : str
+        The object's class (METHODS I1: ``hammer``, ``screwdriver``, ``box``, ``cloth`` …;
+        ``""`` unknown).
+    material : str
+        Its material (``metal``, ``plastic``, ``wood``, ``paper``, ``fabric`` …; ``""`` unknown).
+    deformable : bool
+        A deformable item (cloth, glove, mask: METHODS I1).
+    rests_on : tuple of int
+        The support graph: 1-based indices into the frame's ``objects`` (= mask labels) of the
+        objects this one rests on; empty when it rests on the table or bin floor only.
     """
 
     object_id: str
     pose: np.ndarray
     reflective: bool = False
     transparent: bool = False
+    object_class: str = ""
+    material: str = ""
+    deformable: bool = False
+    rests_on: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
