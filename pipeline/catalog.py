@@ -14,7 +14,7 @@ A catalog file looks like::
         scale: 1.0                          # optional extra factor (e.g. a URDF scale)
         id: "{parent}"                      # object_id template: {parent} {stem} {name}
         masses: meshes/ycb/masses.csv       # optional, columns object,mass_kg
-        categories: meshes/ycb/categories.csv  # optional, columns object,category[,material]
+        categories: meshes/ycb/categories.csv  # optional, columns object,category[,material][,class]
       planner:
         kind: grasps                        # user grasps to label (Parquet)
         path: grasps/planner.parquet        # columns object_id, center, axis, width[, approach]
@@ -24,6 +24,7 @@ A catalog file looks like::
         scenes: 12
         draw: random                        # or cycle: scene i takes the next objects in id order
         render: {objects_per_scene: [3, 5], width: 640, height: 480}   # RenderParams fields
+        # trials: 3                         # optional: each scene rendered 3 times, same layout, new noise
       realsense:
         kind: captures                      # real RGB-D frames
         format: npz                         # depth in metres, NaN invalid, K in the file
@@ -165,6 +166,7 @@ class MeshEntry:
     sample_grasps: bool = True
     category: str | None = None
     material: str | None = None
+    object_class: str | None = None  # METHODS I's class (the table's optional ``class`` column)
 
     kind = "object"
 
@@ -245,6 +247,7 @@ class SceneSource:
     render: tuple[tuple[str, Any], ...]
     objects: tuple[str, ...] | None = None  # the object ids scenes draw from (default: all)
     draw: str = "random"  # "random": k objects drawn per scene; "cycle": scene i takes the next k in order
+    trials: int = 1  # renders per scene: the same layout (render layout_seed), independent sensor noise
 
 
 @dataclass
@@ -298,9 +301,12 @@ def _read_masses(path: Path, where: str, problems: list[Problem]) -> dict[str, f
     return masses
 
 
-def _read_categories(path: Path, where: str, problems: list[Problem]) -> dict[str, tuple[str, str | None]]:
-    """``object,category[,material]`` rows → object id → (category, material or None)."""
-    out: dict[str, tuple[str, str | None]] = {}
+def _read_categories(path: Path, where: str, problems: list[Problem]
+                     ) -> dict[str, tuple[str, str | None, str | None]]:
+    """``object,category[,material][,class]`` rows → object id → (category, material or None,
+    class or None). ``class`` is the finer object class of METHODS I (hammer, screwdriver, box
+    …); ``category`` the recognition category of METHODS G (tool, box …)."""
+    out: dict[str, tuple[str, str | None, str | None]] = {}
     try:
         with open(path, newline="") as f:
             reader = csv.DictReader(f)
@@ -310,13 +316,14 @@ def _read_categories(path: Path, where: str, problems: list[Problem]) -> dict[st
             for i, row in enumerate(reader, start=2):
                 oid, cat = (row.get("object") or "").strip(), (row.get("category") or "").strip()
                 mat = (row.get("material") or "").strip() or None
+                cls = (row.get("class") or "").strip() or None
                 if not oid or not cat:
                     problems.append(Problem(where, f"{path.name} line {i}: object and category must not be empty"))
                     continue
                 if oid in out:
                     problems.append(Problem(where, f"{path.name} line {i}: object {oid!r} listed twice"))
                     continue
-                out[oid] = (cat, mat)
+                out[oid] = (cat, mat, cls)
     except OSError as exc:
         problems.append(Problem(where, f"cannot read categories file: {exc.strerror}"))
     return out
@@ -379,7 +386,7 @@ def _mesh_source(name: str, cfg: dict, spec: CatalogSpec, allow_outside: bool) -
         mp = _resolve(spec.root, str(cfg["masses"]), spec.root, allow_outside, where, problems)
         if mp is not None:
             masses = _read_masses(mp, where, problems)
-    categories: dict[str, tuple[str, str | None]] = {}
+    categories: dict[str, tuple[str, str | None, str | None]] = {}
     if "categories" in cfg:
         cp = _resolve(spec.root, str(cfg["categories"]), spec.root, allow_outside, where, problems)
         if cp is not None:
@@ -406,7 +413,9 @@ def _mesh_source(name: str, cfg: dict, spec: CatalogSpec, allow_outside: bool) -
             file_type=p.suffix.lower().lstrip("."), units=units,
             scale=float(UNITS[units] * scale), mass_kg=masses.get(oid), extra_scale=float(scale),
             sample_grasps=bool(cfg.get("sample_grasps", True)),
-            category=categories.get(oid, (None, None))[0], material=categories.get(oid, (None, None))[1],
+            category=categories.get(oid, (None, None, None))[0],
+            material=categories.get(oid, (None, None, None))[1],
+            object_class=categories.get(oid, (None, None, None))[2],
         ))
 
 
@@ -444,7 +453,7 @@ _CAPTURE_KEYS = {"kind", "format", "glob", "depth", "color", "id", "camera", "de
 _CAPTURE_FORMATS = ("npz", "png", "npy")
 _FILE_FIELDS = {"dir", "stem", "name", "match"}
 _WORKSPACE_KINDS = ("mask", "polygon", "box_px", "box")
-_SCENE_KEYS = {"kind", "meshes", "objects", "scenes", "draw", "render", "description"}
+_SCENE_KEYS = {"kind", "meshes", "objects", "scenes", "draw", "render", "description", "trials"}
 #: how a scene source picks each scene's objects (see :func:`graspforge.pipeline.plan.scene_entries`)
 SCENE_DRAWS = ("random", "cycle")
 
@@ -727,9 +736,18 @@ def _scene_source(name: str, cfg: dict, spec: CatalogSpec, allow_outside: bool) 
     if draw not in SCENE_DRAWS:
         spec.problems.append(Problem(where, f"draw must be one of {', '.join(SCENE_DRAWS)}; got {draw!r}"))
         return
+    trials = cfg.get("trials", 1)
+    if not isinstance(trials, int) or isinstance(trials, bool) or trials < 1:
+        spec.problems.append(Problem(where, f"trials must be a positive integer; got {trials!r}"))
+        return
+    if "layout_seed" in render or "object_classes" in render:
+        spec.problems.append(Problem(where, "render.layout_seed and render.object_classes are set by the "
+                                            "plan (from trials and the mesh source's categories table)"))
+        return
     spec.scene_sources.append(SceneSource(name=name, meshes=meshes, scenes=n,
                                           render=tuple(sorted((k, _freeze(v)) for k, v in render.items())),
-                                          objects=tuple(objects) if objects else None, draw=draw))
+                                          objects=tuple(objects) if objects else None, draw=draw,
+                                          trials=trials))
 
 
 def _freeze(v: Any) -> Any:

@@ -96,14 +96,26 @@ class SceneEntry:
     rel_path = ""
 
 
-def scene_entries(src: SceneSource, object_ids: list[str], seed: int) -> list[SceneEntry]:
+def scene_entries(src: SceneSource, object_ids: list[str], seed: int,
+                  classes: dict[str, tuple[str, str]] | None = None) -> list[SceneEntry]:
     """Expand a scene source: scene ``i`` places ``k`` objects of the sorted object ids of its
     mesh source, with ``k`` uniform in ``objects_per_scene`` from the scene's own seed (so adding a
     mesh changes only the draws, never the ids). ``draw: random`` draws them without
     replacement; ``draw: cycle`` takes the next ``k`` ids in order, wrapping around (every object
-    appears equally often: scene ``i`` of a one-object source shows object ``i mod n``)."""
+    appears equally often: scene ``i`` of a one-object source shows object ``i mod n``).
+
+    Per scene the render params get: ``layout = layouts[i mod len]`` when ``layouts`` is set
+    (METHODS I1's interaction types, balanced over the scenes); ``object_classes`` (object id,
+    class, material) of its objects listed in ``classes`` (the mesh source's categories table);
+    and with ``trials: T > 1`` the scene becomes ``T`` frames ``<scene>-t0 … -t{T-1}`` with the
+    same objects and ``layout_seed = derive_seed(seed, "layout", <scene>)`` (same layout and
+    light, independent sensor noise: METHODS I5's trials)."""
+    from graspforge.seeds import derive_seed
+
     render = dict(src.render)
     lo, hi = render.get("objects_per_scene", (3, 6))
+    layouts = tuple(render.get("layouts") or ())
+    trials = int(getattr(src, "trials", 1))
     ids = sorted(object_ids)
     out = []
     nxt = 0
@@ -116,7 +128,18 @@ def scene_entries(src: SceneSource, object_ids: list[str], seed: int) -> list[Sc
             nxt += k
         else:
             chosen = tuple(ids[j] for j in rng.choice(len(ids), size=k, replace=False)) if k else ()
-        out.append(SceneEntry(entry_id=sid, source=src.name, index=i, object_ids=chosen, render=src.render))
+        r = dict(src.render)
+        if layouts:
+            r["layout"] = layouts[i % len(layouts)]
+        known = tuple((o, *classes[o]) for o in chosen if classes and o in classes)
+        if known:
+            r["object_classes"] = known
+        if trials > 1:
+            r["layout_seed"] = derive_seed(seed, "layout", sid)
+        rt = tuple(sorted(r.items())) if r != dict(src.render) else src.render
+        for t in range(trials):
+            fid = sid if trials == 1 else f"{sid}-t{t}"
+            out.append(SceneEntry(entry_id=fid, source=src.name, index=i, object_ids=chosen, render=rt))
     return out
 
 
@@ -226,7 +249,9 @@ def make_plan(catalog: CatalogSpec, store: Store, *, seed: int, only: list[str] 
         for src in catalog.scene_sources:
             ids = [e.entry_id for e in meshes.values() if e.source == src.meshes
                    and (src.objects is None or e.entry_id in src.objects)]
-            for sc in scene_entries(src, ids, seed):
+            classes = {e.entry_id: (e.object_class or e.category, e.material or "")
+                       for e in meshes.values() if e.source == src.meshes and e.category is not None}
+            for sc in scene_entries(src, ids, seed, classes):
                 fingerprints[sc.entry_id] = digest({"index": sc.index, "objects": sc.object_ids})
                 entries[sc.entry_id] = sc
     entries = dict(sorted(entries.items()))
@@ -292,7 +317,8 @@ def _entry_fingerprint(e: Any, file_fp: str) -> dict[str, Any]:
                 "units": e.units, "scale": e.scale, "extra_scale": e.extra_scale,
                 "mass_kg": e.mass_kg, "sample_grasps": e.sample_grasps,
                 # only when set: a catalog without categories keeps its keys
-                **({"category": e.category, "material": e.material} if e.category is not None else {})}
+                **({"category": e.category, "material": e.material} if e.category is not None else {}),
+                **({"object_class": e.object_class} if e.object_class is not None else {})}
     if e.kind == "real":
         return {"files": file_fp, "frame_id": e.entry_id, "source": e.source,
                 "paths": e.rel_paths, "capture": e.capture}

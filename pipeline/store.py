@@ -90,8 +90,11 @@ def _fill_groups(root, groups: Iterable[tuple[str, dict[str, np.ndarray]]]) -> N
     for entry_id, arrays in groups:
         g = root.create_group(entry_id)
         for aname, arr in sorted(arrays.items()):
-            z = g.create_array(aname, shape=arr.shape, chunks=arr.shape, dtype=arr.dtype)
-            z[...] = arr
+            # an empty array (a frame without sheets) still needs chunks of size >= 1
+            z = g.create_array(aname, shape=arr.shape, chunks=tuple(max(1, n) for n in arr.shape),
+                               dtype=arr.dtype)
+            if arr.size:
+                z[...] = arr
 
 
 class Store:

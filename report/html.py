@@ -1420,6 +1420,10 @@ def _page(run: _Run) -> str:
         from graspforge.report.transparent import transparent_section
 
         sections.append(("transparent", "Transparent objects (depth confidence)", lambda: transparent_section(run)))
+    if run.has("target_metrics"):  # report/targets.py (METHODS I, papers/002), imported here likewise
+        from graspforge.report.targets import targets_section
+
+        sections.append(("targets", "First targets in stacked clutter", lambda: targets_section(run)))
     sections = [(a, f"{i}. {t}", f) for i, (a, t, f) in enumerate(sections, 1)]
     body = "".join(_section(a, t, f) for a, t, f in sections)
     nav = "".join(f'<a href="#{a}">{_e(t)}</a>' for a, t, _ in sections)

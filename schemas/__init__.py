@@ -308,7 +308,7 @@ MAT3 = pa.list_(pa.float64(), 9)   # row-major 3x3 matrix
 
 FRAMES = DatasetSpec(
     name="frames",
-    version="1.2",
+    version="1.3",
     format="zarr",
     description="One row per RGB-D frame, real or rendered (METHODS B1); images in frames.zarr/<frame_id>/.",
     schema=pa.schema(
@@ -342,6 +342,16 @@ FRAMES = DatasetSpec(
             ("has_depth_true", pa.bool_()),  # depth_true holds data (rendered scenes)
             ("has_completion", pa.bool_()),  # depth_completed, depth_sigma and confidence hold data
             ("background", pa.string()),  # rendered: table look (patterned, matte, reflective); null: unknown
+            # per object, like reflective (METHODS I1): class, material ("" unknown), a deformable sheet,
+            # the labels (1-based) of the objects it rests on (empty: the table / bin floor)
+            ("object_classes", pa.list_(pa.string())),
+            ("materials", pa.list_(pa.string())),
+            ("deformable", pa.list_(pa.bool_())),
+            ("rests_on", pa.list_(pa.list_(pa.int32()))),
+            ("scene_layout", pa.string()),  # rendered stacked layouts: the interaction type; null: scatter / real
+            # per object: vertices and faces of its sheet in sheet_vertices / sheet_faces (0: not a sheet)
+            ("sheet_vertex_counts", pa.list_(pa.int32())),
+            ("sheet_face_counts", pa.list_(pa.int32())),
         ]
     ),
     arrays=(
@@ -358,6 +368,10 @@ FRAMES = DatasetSpec(
                   "sigma of the completed depth, m; NaN-filled unless has_completion"),
         ArraySpec("confidence", "float32", ("H", "W"),
                   "confidence of the completed depth; NaN-filled unless has_completion"),
+        ArraySpec("sheet_vertices", "float64", ("V", 3),
+                  "deformable sheets' vertices, base frame, m, objects in order (sheet_vertex_counts)"),
+        ArraySpec("sheet_faces", "int32", ("F", 3),
+                  "deformable sheets' faces, indices into each sheet's own vertices (sheet_face_counts)"),
     ),
 )
 
@@ -905,3 +919,7 @@ DATASETS.update({s.name: s for s in _TRANSPARENT_SPECS})
 def descriptors_schema() -> pa.Schema:
     """Columns of the ``descriptors`` dataset (from the descriptor registry)."""
     return _descriptor_schema()
+# the first-target preselection system (METHODS I) likewise
+from .targets import SPECS as _TARGET_SPECS  # noqa: E402
+
+DATASETS.update({s.name: s for s in _TARGET_SPECS})

@@ -24,8 +24,9 @@ says what it asserts. The checks are:
 ``check_one_and_two_workers``      real runs on 1 and 2 workers write identical files
 =================================  ==========================================================
 
-The shared data (see :func:`write_contract_catalog`): four YCB meshes, two user grasps on one of
-them, eight scenes rendered from the meshes and two RealSense frames, with trimmed params; every per-entry unit
+The shared data (see :func:`write_contract_catalog`): four YCB meshes (with classes and
+materials), two user grasps on one of them, eight scenes rendered from the meshes, four stacked
+layouts with deformable sheets and two RealSense frames, with trimmed params; every per-entry unit
 computed in-process with ``run_batch`` in DAG order (:func:`build_entry_store`); the datasets
 committed and every dataset stage run in-process on them (:func:`build_dataset_store`); and two
 real runs of the catalog on Dask clusters of one and two workers (:func:`build_worker_stores`).
@@ -95,6 +96,7 @@ PARAMS = {
     # the transparent-object sweep and study (off by default): on here, at one missing ratio
     "depth_sweep": {"enabled": True, "ratios": [0.5]},
     "transparent_study": {"n_trees": 4, "n_inner_folds": 2, "n_resamples": 100, "target": "any"},
+    "target_study": {"n_resamples": 200},
     # the physics check is off by default: on here, so its stages' contracts run the real path
     "convex_parts": {"enabled": True},
     "grasp_sim": {"n_per_object": 2},
@@ -138,9 +140,14 @@ def write_contract_catalog(folder: Path) -> Path:
     import pyarrow.parquet as pq
 
     pq.write_table(pa.table(USER_GRASPS), folder / "user_grasps.parquet")
+    # class and material (METHODS G, I): the shipped table's rows for the four scans
+    table = (Path(__file__).resolve().parents[1] / "catalog" / "categories" / "ycb.csv").read_text().splitlines()
+    (folder / "categories.csv").write_text("\n".join([table[0]] + [r for r in table[1:]
+                                                                    if r.split(",")[0] in OBJECTS]) + "\n")
     cat = {
         "sources": {
-            "ycb": {"kind": "meshes", "glob": "meshes/*/model.obj", "units": "m", "id": "{parent}"},
+            "ycb": {"kind": "meshes", "glob": "meshes/*/model.obj", "units": "m", "id": "{parent}",
+                    "categories": "categories.csv"},
             "planner": {"kind": "grasps", "path": "user_grasps.parquet"},
             "bin": {"kind": "rendered_scenes", "meshes": "ycb", "scenes": 8,
                     "render": {"objects_per_scene": [3, 4], "width": 320, "height": 240,
@@ -148,6 +155,13 @@ def write_contract_catalog(folder: Path) -> Path:
                                # half the scans clear (METHODS H1), on all three backgrounds
                                "transparent_fraction": 0.5,
                                "backgrounds": ["matte", "patterned", "reflective"]}},
+            # stacked rigid / deformable layouts (METHODS I1), one of each interaction type
+            "stacks": {"kind": "rendered_scenes", "meshes": "ycb", "scenes": 4,
+                       "render": {"objects_per_scene": [2, 2], "width": 320, "height": 240,
+                                  "fx": 300.0, "fy": 300.0, "bin_height": 0.05, "pack": False,
+                                  "material_looks": True,
+                                  "layouts": ["rigid_on_deformable", "deformable_on_rigid",
+                                              "adjacent", "multi_layer"]}},
             "rs": {"kind": "captures", "format": "npz", "glob": "rs/*.npz", "depth_units": "m"},
         },
         "params": {k: p for k, v in PARAMS.items() if (p := _placed(k, v))},

@@ -230,7 +230,7 @@ def test_frame_record_round_trips_the_new_fields_bitwise():
                                                          background="matte"),
                      rng=np.random.default_rng(5))
     names = {a.name for a in FRAMES.arrays}
-    assert FRAMES.version == "1.2"
+    assert FRAMES.version == "1.3"
 
     def trip(fr):
         row, arrays = frame_record(fr, source="s", kind="rendered")

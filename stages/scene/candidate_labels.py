@@ -15,6 +15,10 @@ Choices (all documented here; the numeric ones are :class:`LabelParams` fields):
   the centre, METHODS B1/B2). ``0`` (background) and ``-1`` (unknown) mean no target: ``object_id``,
   ``pfc`` and ``n_samples`` are null and the candidate is infeasible; collision and reach are
   still computed. An index beyond the scene's objects is inconsistent input (:class:`BadInput`).
+- **Deformable targets.** A stacked layout's sheets (cloth, glove, mask: METHODS I1) are in the
+  collision world (``frame.sheets``, base frame) like any object; a candidate centred on one keeps
+  its ``object_id`` but gets no ``pfc`` (rigid-body robustness says nothing about fabric) and is
+  never feasible.
 - **Robustness in the object frame.** The line ``(center_base, axis_base)`` is mapped into the
   object frame with the inverse of the object's pose (``c_o = Rᵀ(c − t)``, ``v_o = Rᵀv``; the pose
   must be rigid) and labelled by :func:`graspforge.stages.mesh.robustness.label_robustness` on the
@@ -430,6 +434,9 @@ def label_candidates(frame: Frame, candidates: pa.Table, meshes: dict[str, trime
         object without mesh or with a non-rigid pose.
     """
     seed = int(rng.integers(0, 2**63))
+    # a stacked layout's deformable sheets are obstacles too; they are not catalog meshes
+    if frame.sheets:
+        meshes = {**meshes, **frame.sheets}
     n = candidates.num_rows
     ids = _ints(candidates, "candidate_id", np.int64, 0)
     fids = candidates.column("frame_id").combine_chunks()
@@ -467,7 +474,12 @@ def label_candidates(frame: Frame, candidates: pa.Table, meshes: dict[str, trime
     pfc = np.full(n, np.nan)
     n_samples = np.zeros(n, dtype=np.int32)
     has_target = valid & (obj_index >= 1)
-    object_id: list[str | None] = [None] * n
+    # a deformable sheet has no rigid-body robustness: no pfc, never feasible (its id is kept)
+    soft = np.array([bool(frame.objects[int(k) - 1].deformable) if k >= 1 else False
+                     for k in obj_index], dtype=bool)
+    object_id: list[str | None] = [frame.objects[int(k) - 1].object_id if (s_ and valid[i]) else None
+                                   for i, (k, s_) in enumerate(zip(obj_index, soft))]
+    has_target &= ~soft
     rob = params.robustness
     prof = rob.resolved()
     for k in np.unique(obj_index[has_target]):
@@ -535,7 +547,7 @@ def _declare():
     return Stage("candidate_labels", run, per="frame", kinds=("rendered",),
                  inputs={"frame": Loaded("frames"), "candidates": Table("candidates"),
                          "meshes": SceneObjects("objects"), "poses": SceneObjects("poses"), "rng": Rng()},
-                 outputs=("candidate_labels",), params=LabelParams, version=1,
+                 outputs=("candidate_labels",), params=LabelParams, version=2,
                  description="ground truth of rendered candidates: robustness, collision and reach (METHODS B5)")
 
 

@@ -91,5 +91,5 @@ def _load(table, arrays) -> Frame:
 STAGE = Stage("frames", run, per="frame",
               inputs={"entry": Entry(), "files": EntryFiles(), "meshes": SceneObjects("objects"),
                       "poses": SceneObjects("poses"), "rng": Rng()},
-              outputs=("frames",), params=FrameParams, version=3, load=_load, load_cache=8,
+              outputs=("frames",), params=FrameParams, version=4, load=_load, load_cache=8,
               description="an RGB-D frame, rendered from its objects or loaded from a capture, with its support surface and completed depth (METHODS B1, B6, H2)")

@@ -327,6 +327,36 @@ class RenderParams:
         pixel is a depth hole, degrees.
     background_hole_prob : float
         Probability of a random depth hole at a reflective table pixel.
+    layout : str
+        ``"scatter"`` (default: every object on the bin floor, apart, as described above) or
+        a stacked interaction type of METHODS I1 (:data:`.stacking.LAYOUT_TYPES`:
+        ``rigid_on_deformable``, ``deformable_on_rigid``, ``adjacent``, ``multi_layer``),
+        built by :func:`.stacking.build_stacked` with procedural deformable sheets.
+    layouts : tuple of str
+        For a catalog source: scene ``i`` takes ``layouts[i mod len]`` as its ``layout`` (the
+        plan sets it; the renderer reads only ``layout``).
+    layout_seed : int or None
+        When set, the light and every placement draw come from a generator of this seed and
+        only the sensor and colour noise from the scene's generator: several *trials* of one
+        layout (METHODS I5: the same objects in the same places, independent sensor noise).
+    deformable_kinds : tuple of str
+        Sheet kinds a stacked layout draws from (:data:`.stacking.DEFORMABLE_KINDS`).
+    sheet_grid : int
+        Vertices along each side of a sheet's grid.
+    sheet_thickness_m : float
+        Height of a sheet above what it lies on, m.
+    fold_amplitude_m : (float, float)
+        Range of the fold ridges' amplitude, m.
+    object_classes : tuple of (object_id, class, material)
+        The objects' classes and materials (the plan fills it from the mesh source's
+        ``categories`` table); carried into :class:`~.rgbd.SceneObject`.
+    material_looks : bool
+        Render by material (METHODS I1): albedo and texture statistics per material
+        (:func:`material_look`) and metal parts with specular depth holes. False (default):
+        every object keeps its hashed look.
+    metal_glare : float
+        With ``material_looks``: a metal pixel's depth is a hole where the Blinn–Phong term
+        ``max(0, n·h)^40`` of its face exceeds this (a glare spot; no random draw).
     """
 
     width: int = 640
@@ -378,6 +408,16 @@ class RenderParams:
     background_specular: float = 0.6
     background_glare_deg: float = 6.0
     background_hole_prob: float = 0.01
+    layout: str = "scatter"
+    layouts: tuple[str, ...] = ()
+    layout_seed: int | None = None
+    deformable_kinds: tuple[str, ...] = ("cloth", "glove", "mask")
+    sheet_grid: int = 32
+    sheet_thickness_m: float = 0.002
+    fold_amplitude_m: tuple[float, float] = (0.003, 0.010)
+    object_classes: tuple = ()
+    material_looks: bool = False
+    metal_glare: float = 0.25
 
     def __post_init__(self) -> None:
         # YAML gives lists: store tuples of floats / ints (hashable, frozen).
@@ -437,6 +477,39 @@ class RenderParams:
             if b not in BACKGROUNDS:
                 raise ValueError(f"background must be one of {BACKGROUNDS}, got {b!r}")
         object.__setattr__(self, "backgrounds", bgs)
+        from graspforge.stages.scene.stacking import DEFORMABLE_KINDS, LAYOUT_TYPES
+
+        lays = self.layouts
+        lays = (lays,) if isinstance(lays, str) else tuple(str(x) for x in lays)
+        for lay in (self.layout, *lays):
+            if lay not in ("scatter", *LAYOUT_TYPES):
+                raise ValueError(f"layout must be 'scatter' or one of {LAYOUT_TYPES}, got {lay!r}")
+        object.__setattr__(self, "layouts", lays)
+        kinds = self.deformable_kinds
+        kinds = (kinds,) if isinstance(kinds, str) else tuple(str(x) for x in kinds)
+        if not kinds or any(k not in DEFORMABLE_KINDS for k in kinds):
+            raise ValueError(f"deformable_kinds must be a non-empty subset of {DEFORMABLE_KINDS}, "
+                             f"got {self.deformable_kinds!r}")
+        object.__setattr__(self, "deformable_kinds", kinds)
+        if self.layout_seed is not None:
+            if isinstance(self.layout_seed, bool) or int(self.layout_seed) != self.layout_seed \
+                    or self.layout_seed < 0:
+                raise ValueError(f"layout_seed must be a non-negative integer, got {self.layout_seed!r}")
+            object.__setattr__(self, "layout_seed", int(self.layout_seed))
+        if int(self.sheet_grid) < 4:
+            raise ValueError(f"sheet_grid must be >= 4, got {self.sheet_grid!r}")
+        fa = tuple(float(x) for x in self.fold_amplitude_m)
+        if len(fa) != 2 or not 0.0 <= fa[0] <= fa[1]:
+            raise ValueError(f"fold_amplitude_m must be (lo, hi) with 0 <= lo <= hi, got {fa!r}")
+        object.__setattr__(self, "fold_amplitude_m", fa)
+        if not self.sheet_thickness_m >= 0:
+            raise ValueError(f"sheet_thickness_m must be >= 0, got {self.sheet_thickness_m!r}")
+        oc = []
+        for row in self.object_classes:
+            if len(row) != 3:
+                raise ValueError(f"object_classes rows are (object_id, class, material), got {row!r}")
+            oc.append(tuple("" if x is None else str(x) for x in row))
+        object.__setattr__(self, "object_classes", tuple(oc))
         if self.distractor is None:
             return
         if self.distractor not in DISTRACTOR_DEFAULTS:
@@ -659,6 +732,64 @@ def object_look(object_id: str) -> dict:
     axis = np.array([r * math.cos(phi), r * math.sin(phi), z])
     return {"color_a": a, "color_b": b, "pattern": "stripes" if u[4] < 0.5 else "checker",
             "period": 0.008 + 0.032 * u[7], "axis": axis}
+
+
+#: Per material (METHODS I1, ``material_looks``): hue range (None: any), saturation and value
+#: ranges, the pattern, its period range (m) and the second colour's factor on the first.
+_MATERIAL_LOOKS = {
+    "metal": (None, (0.0, 0.12), (0.45, 0.75), "stripes", (0.002, 0.004), 1.15),   # brushed
+    "plastic": (None, (0.60, 0.90), (0.60, 0.90), "checker", (0.040, 0.060), 0.92),  # near uniform
+    "wood": ((0.06, 0.10), (0.45, 0.65), (0.50, 0.75), "stripes", (0.003, 0.008), 0.75),  # grain
+    "paper": (None, (0.30, 0.80), (0.60, 0.90), "checker", (0.010, 0.025), None),  # print on white
+    "fabric": (None, (0.30, 0.70), (0.35, 0.80), "checker", (0.002, 0.004), 0.80),  # weave
+    "foam": ((0.12, 0.35), (0.50, 0.80), (0.70, 0.90), "checker", (0.0015, 0.0025), 0.92),  # pores
+    "leather": ((0.05, 0.09), (0.50, 0.70), (0.25, 0.45), "checker", (0.001, 0.002), 0.85),
+}
+
+
+def material_look(object_id: str, material: str) -> dict:
+    """The look of an object of a material (``material_looks``): the same keys as
+    :func:`object_look`, with the colour statistics and texture scale of
+    :data:`_MATERIAL_LOOKS` (hashed from the id, salt ``"material"``); an unlisted material
+    (ceramic, glass, rubber, unknown) keeps :func:`object_look`."""
+    spec = _MATERIAL_LOOKS.get(material)
+    if spec is None:
+        return object_look(object_id)
+    hue, sat, val, pattern, period, factor = spec
+    u = _digest(object_id, "material")
+    h = u[0] if hue is None else hue[0] + (hue[1] - hue[0]) * u[0]
+    a = _hsv_to_rgb(h, sat[0] + (sat[1] - sat[0]) * u[1], val[0] + (val[1] - val[0]) * u[2])
+    b = np.full(3, 0.92) if factor is None else np.clip(a * factor, 0.0, 1.0)
+    look = object_look(object_id)
+    look.update(color_a=a, color_b=b, pattern=pattern,
+                period=period[0] + (period[1] - period[0]) * u[3])
+    return look
+
+
+def _material_of(object_id: str, params: "RenderParams") -> str:
+    for oid, _, mat in params.object_classes:
+        if oid == object_id:
+            return mat
+    return "fabric" if object_id.split("-")[0] in _SHEET_KINDS and "-" in object_id else ""
+
+
+def _look_of(object_id: str, params: "RenderParams") -> dict:
+    if params.material_looks:
+        return material_look(object_id, _material_of(object_id, params))
+    return object_look(object_id)
+
+
+def _reflective_of(object_id: str, params: "RenderParams") -> bool:
+    """Reflective by the hashed fraction (random holes at ``reflective_hole_prob``)."""
+    return is_reflective(object_id, params.reflective_fraction)
+
+
+def _is_metal(object_id: str, params: "RenderParams") -> bool:
+    """Made of metal with ``material_looks``: specular depth holes where the highlight is."""
+    return bool(params.material_looks and _material_of(object_id, params) == "metal")
+
+
+_SHEET_KINDS = ("cloth", "glove", "mask")
 
 
 _STABLE_CACHE: "OrderedDict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]]" = OrderedDict()
@@ -1041,7 +1172,7 @@ def _shade(tri, t, d, nrm, label, placed, params: RenderParams, light: np.ndarra
             continue
         R, tr = pose[:3, :3], pose[:3, 3]
         q = np.stack([px[sel] - tr[0], py[sel] - tr[1], pz[sel] - tr[2]], axis=1) @ R  # R^T p
-        look = object_look(oid)
+        look = _look_of(oid, params)
         if look["pattern"] == "stripes":
             f = np.floor(q @ look["axis"] / look["period"]).astype(np.int64) & 1
         else:
@@ -1231,8 +1362,17 @@ def render_scene(meshes: dict[str, trimesh.Trimesh], *, scene_id: str, params: R
     c = cam[:3, 3]
     w, h = int(params.width), int(params.height)
     bg = scene_background(scene_id, params)
-    light = _light(params, rng)
-    placed = _place_objects(meshes, params, rng, poses)
+    # trials of one layout: the light and the placement from the layout's own generator
+    place_rng = rng if params.layout_seed is None else np.random.default_rng(params.layout_seed)
+    light = _light(params, place_rng)
+    if params.layout == "scatter":
+        placed = _place_objects(meshes, params, place_rng, poses)
+        stacked = None
+    else:
+        from graspforge.stages.scene.stacking import build_stacked
+
+        stacked = build_stacked(meshes, params.layout, params, place_rng, poses)
+        placed = [(it.object_id, it.mesh, it.pose) for it in stacked]
     t1 = time.perf_counter()
     tm["place"] = t1 - t0
     isect, tab, owner = _build_scene(placed, params)
@@ -1259,13 +1399,19 @@ def render_scene(meshes: dict[str, trimesh.Trimesh], *, scene_id: str, params: R
                      + params.transparent_specular * behind["spec"][:, None])
     t4 = time.perf_counter()
     tm["shade"] = t4 - t3
-    refl_ids = [k for k, (oid, _, _) in enumerate(placed, start=1)
-                if is_reflective(oid, params.reflective_fraction)]
+    refl_ids = [k for k, (oid, _, _) in enumerate(placed, start=1) if _reflective_of(oid, params)]
+    metal_ids = [k for k, (oid, _, _) in enumerate(placed, start=1) if _is_metal(oid, params)]
+    metal_holes = None
+    if metal_ids:  # specular holes on metal: where the Blinn-Phong highlight is strong (no draw)
+        metal_holes = (np.isin(label, metal_ids)
+                       & (_specular(nrm, d, light) > params.metal_glare)).reshape(h, w)
     masks = np.maximum(label, 0).reshape(h, w)
     reflective = np.isin(masks, refl_ids) if refl_ids else None
     zt = depth.reshape(h, w)
     noisy, sensor_holes = _sensor_noise(zt, reflective=reflective, params=params, rng=rng)
     noisy[sensor_holes | _out_of_range(noisy, params)] = np.nan
+    if metal_holes is not None:
+        noisy[metal_holes] = np.nan
     noisy = noisy.astype(np.float32)
     rgb = rgb.astype(np.float32)
     rgb *= np.float32(255.0)
@@ -1292,12 +1438,25 @@ def render_scene(meshes: dict[str, trimesh.Trimesh], *, scene_id: str, params: R
     tm["noise"] = time.perf_counter() - t4
     if timings is not None:
         timings.update(tm)
-    objects = [SceneObject(oid, pose, is_reflective(oid, params.reflective_fraction),
-                           is_transparent(oid, params))
-               for oid, _, pose in placed]
+    classes = {oid: (cls, mat) for oid, cls, mat in params.object_classes}
+    objects, sheets = [], {}
+    for k, (oid, mesh, pose) in enumerate(placed):
+        it = None if stacked is None else stacked[k]
+        if it is not None and it.deformable:
+            cls, mat = it.kind, "fabric"
+            sheets[oid] = mesh
+        else:
+            cls, mat = classes.get(oid, ("", ""))
+        objects.append(SceneObject(oid, pose, _reflective_of(oid, params), is_transparent(oid, params),
+                                   object_class=cls, material=mat,
+                                   deformable=bool(it is not None and it.deformable),
+                                   rests_on=() if it is None else tuple(it.rests_on)))
+    info = {"background": bg}
+    if params.layout != "scatter":
+        info["layout"] = params.layout
     return Frame(frame_id=scene_id, color=color, depth=noisy, K=K, cam_to_base=cam,
                  masks=masks.astype(np.int16), objects=objects, layout=scene_layout(params),
-                 info={"background": bg}, depth_true=zt.astype(np.float32))
+                 info=info, depth_true=zt.astype(np.float32), sheets=sheets)
 
 
 def _behind(placed, trans_ids, tsel, d, nrm, cam, params: RenderParams, light, bg) -> dict:

@@ -155,6 +155,10 @@ class Frame:
     depth_completed, depth_sigma, confidence : float32 (H, W) or None
         Depth completion (filled by a later stage; carried and recorded here): the completed
         depth (m), its σ (m) and a confidence per pixel. None until set.
+    sheets : dict object_id → trimesh.Trimesh
+        The procedural deformable sheets of a stacked layout (METHODS I1), base frame (their
+        ``SceneObject.pose`` is the identity): the geometry a collision check needs for
+        objects that are not catalog meshes. Empty otherwise.
     """
 
     frame_id: str
@@ -173,6 +177,7 @@ class Frame:
     depth_completed: np.ndarray | None = None
     depth_sigma: np.ndarray | None = None
     confidence: np.ndarray | None = None
+    sheets: dict = field(default_factory=dict)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -186,7 +191,7 @@ class Frame:
                      self.cam_to_base.copy(), cp(self.masks), list(self.objects), self.layout,
                      cp(self.workspace), cp(self.support_plane), cp(self.support_inliers),
                      dict(self.info), cp(self.depth_true), cp(self.depth_completed),
-                     cp(self.depth_sigma), cp(self.confidence))
+                     cp(self.depth_sigma), cp(self.confidence), dict(self.sheets))
 
 
 def layout_to_list(layout: Layout | None) -> list[float] | None:
@@ -251,6 +256,11 @@ def frame_record(frame: Frame, *, source: str, kind: str) -> tuple[dict, dict[st
         "has_depth_true": frame.depth_true is not None,
         "has_completion": all(getattr(frame, k) is not None for k in _COMPLETION),
         "background": frame.info.get("background"),
+        "object_classes": [o.object_class for o in frame.objects],
+        "materials": [o.material for o in frame.objects],
+        "deformable": [bool(o.deformable) for o in frame.objects],
+        "rests_on": [[int(x) for x in o.rests_on] for o in frame.objects],
+        "scene_layout": frame.info.get("layout"),
     }
     def u8(a):
         return (np.zeros((h, w), np.uint8) if a is None
@@ -261,6 +271,20 @@ def frame_record(frame: Frame, *, source: str, kind: str) -> tuple[dict, dict[st
               "masks": (np.zeros((h, w), np.int16) if frame.masks is None
                         else np.ascontiguousarray(frame.masks, dtype=np.int16)),
               "workspace": u8(frame.workspace), "support": u8(frame.support_inliers)}
+    sv, sf, nv, nf = [], [], [], []
+    for o in frame.objects:
+        m = frame.sheets.get(o.object_id)
+        v = np.zeros((0, 3)) if m is None else np.asarray(m.vertices, dtype=np.float64)
+        f = np.zeros((0, 3), np.int32) if m is None else np.asarray(m.faces, dtype=np.int32)
+        sv.append(v)
+        sf.append(f)
+        nv.append(len(v))
+        nf.append(len(f))
+    row["sheet_vertex_counts"], row["sheet_face_counts"] = nv, nf
+    arrays["sheet_vertices"] = np.ascontiguousarray(np.concatenate(sv) if sv else np.zeros((0, 3)),
+                                                    dtype=np.float64)
+    arrays["sheet_faces"] = np.ascontiguousarray(np.concatenate(sf) if sf else np.zeros((0, 3)),
+                                                 dtype=np.int32)
     for k in _FLOAT_ARRAYS:
         a = getattr(frame, k)
         if a is not None and np.shape(a) != (h, w):
@@ -285,14 +309,36 @@ def frame_from_record(row: dict, arrays: dict[str, np.ndarray]) -> Frame:
     transparent = row.get("transparent")
     if transparent is None:  # rows written before the column existed
         transparent = [False] * len(ids)
+    n = len(ids)
+    classes = row.get("object_classes") or [""] * n
+    materials = row.get("materials") or [""] * n
+    deformable = row.get("deformable") or [False] * n
+    rests = row.get("rests_on") or [[]] * n
     objects = [SceneObject(oid, np.asarray(pose, dtype=np.float64).reshape(4, 4), bool(refl),
-                           bool(tr))
-               for oid, pose, refl, tr in zip(ids, row["object_poses"], row["reflective"],
-                                              transparent)]
+                           bool(tr), object_class=cls or "", material=mat or "",
+                           deformable=bool(dfm), rests_on=tuple(int(x) for x in (ro or ())))
+               for oid, pose, refl, tr, cls, mat, dfm, ro in zip(
+                   ids, row["object_poses"], row["reflective"], transparent, classes, materials,
+                   deformable, rests)]
+    sheets = {}
+    nv, nf = row.get("sheet_vertex_counts"), row.get("sheet_face_counts")
+    if nv and any(nv) and "sheet_vertices" in arrays:
+        import trimesh
+
+        v_all, f_all = np.asarray(arrays["sheet_vertices"]), np.asarray(arrays["sheet_faces"])
+        v0 = f0 = 0
+        for oid, a, b in zip(ids, nv, nf):
+            if a:
+                sheets[oid] = trimesh.Trimesh(vertices=v_all[v0:v0 + a].copy(),
+                                              faces=f_all[f0:f0 + b].astype(np.int64),
+                                              process=False)
+            v0, f0 = v0 + a, f0 + b
     plane = row.get("support_plane")
     info = {k: row[k] for k in ("workspace_source", "workspace_margin_px", "masks_source",
                                 "pose_source", "color_resampled", "background")
             if row.get(k) is not None}
+    if row.get("scene_layout") is not None:
+        info["layout"] = row["scene_layout"]
 
     def opt(name, flag):
         return arrays[name] if row.get(flag) and name in arrays else None
@@ -312,4 +358,5 @@ def frame_from_record(row: dict, arrays: dict[str, np.ndarray]) -> Frame:
         depth_completed=opt("depth_completed", "has_completion"),
         depth_sigma=opt("depth_sigma", "has_completion"),
         confidence=opt("confidence", "has_completion"),
+        sheets=sheets,
     )
