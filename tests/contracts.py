@@ -157,7 +157,7 @@ def write_contract_catalog(folder: Path) -> Path:
                                "backgrounds": ["matte", "patterned", "reflective"]}},
             # stacked rigid / deformable layouts (METHODS I1), one of each interaction type
             "stacks": {"kind": "rendered_scenes", "meshes": "ycb", "scenes": 4,
-                       "render": {"objects_per_scene": [2, 2], "width": 320, "height": 240,
+                       "render": {"objects_per_scene": [3, 3], "width": 320, "height": 240,
                                   "fx": 300.0, "fy": 300.0, "bin_height": 0.05, "pack": False,
                                   "material_looks": True,
                                   "layouts": ["rigid_on_deformable", "deformable_on_rigid",

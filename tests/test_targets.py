@@ -186,3 +186,31 @@ def test_study_metrics_and_exact_paired_tests():
         ps.append(c["p_value"])
     assert len(comps) == 6
     assert [c["p_holm"] for c in comps] == pytest.approx(list(holm(ps)))
+
+
+def test_real_frames_take_their_masks_and_the_instance_class_table():
+    """A real capture: its instance labels become detections (confidence 1), classes from the
+    ``instance_classes`` rows of that frame only; without masks, no rows and a note."""
+    from types import SimpleNamespace
+
+    from graspforge.stages.scene import targets as tg
+
+    f, _ = _stack_frame(True)
+    f.objects = []  # a real frame has no scene objects
+    entry = SimpleNamespace(kind="real", source="cam", entry_id=f.frame_id)
+    p = TargetParams(instance_classes=(("f-t0", 1, "cloth", "fabric"), ("f-t0", 2, "hammer", "metal"),
+                                       ("other", 1, "hammer", "metal")))
+    out = tg.run(entry, f, params=p, rng=np.random.default_rng(0))
+    t = out.table.to_pandas()
+    ours = t[t.variant == "ours"].set_index("label")
+    assert ours.loc[1, "object_class"] == "cloth" and ours.loc[2, "material"] == "metal"
+    assert (ours.confidence == 1.0).all() and ours.object_id.isna().all()
+    assert ours.loc[1, "blocked"] and ours.loc[2, "selected"]
+    # a label the table does not list: unknown class, M = 0.55, never blocked
+    out = tg.run(entry, f, params=TargetParams(), rng=np.random.default_rng(0))
+    t = out.table.to_pandas()
+    assert set(t.object_class) == {""} and not t.blocked.any()
+    assert np.allclose(t.M, 0.55)
+    f.masks = None
+    out = tg.run(entry, f, params=TargetParams(), rng=np.random.default_rng(0))
+    assert out.table.num_rows == 0 and "no_detections" in out.info
