@@ -1420,7 +1420,7 @@ def _page(run: _Run) -> str:
         from graspforge.report.transparent import transparent_section
 
         sections.append(("transparent", "Transparent objects (depth confidence)", lambda: transparent_section(run)))
-    if run.has("target_metrics"):  # report/targets.py (METHODS I, papers/002), imported here likewise
+    if run.has("target_metrics") and len(run.table("target_metrics")):  # report/targets.py (METHODS I, papers/002), imported here likewise
         from graspforge.report.targets import targets_section
 
         sections.append(("targets", "First targets in stacked clutter", lambda: targets_section(run)))

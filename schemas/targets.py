@@ -100,6 +100,7 @@ TARGET_METRICS = _spec(
             ("value", pa.float64()),
             ("lo", pa.float64()),
             ("hi", pa.float64()),
+            ("se", pa.float64()),  # bootstrap standard error
             ("n_frames", pa.int32()),
             ("n_layouts", pa.int32()),
             ("difference", pa.float64()),  # value minus ours (ablation / sensitivity tables)

@@ -83,7 +83,7 @@ USER_GRASPS = {"object_id": ["061_foam_brick"] * 2,
 #: at the top level or in a nested group (``n_trees`` may live in ``model``).
 PARAMS = {
     "grasps": {"n_grasps": 15},
-    "candidates": {"n_candidates": 16},
+    "candidates": {"n_candidates": 24},
     "replicas": {"n_replicas": 2},
     "pfc_forest": {"n_trees": 4, "trees_per_task": 2, "n_folds": 2},
     "screening": {"variants": [], "n_folds": 3, "n_inner": 2, "n_trees": 6, "trees_per_task": 6,
@@ -155,13 +155,14 @@ def write_contract_catalog(folder: Path) -> Path:
                                # half the scans clear (METHODS H1), on all three backgrounds
                                "transparent_fraction": 0.5,
                                "backgrounds": ["matte", "patterned", "reflective"]}},
-            # stacked rigid / deformable layouts (METHODS I1), one of each interaction type
+            # stacked rigid / deformable layouts (METHODS I1): two of the three-layer type and two
+            # of a rigid object on a sheet (the unit tests build the other two types), so the
+            # study's stratified bootstrap has two layouts per type to draw from
             "stacks": {"kind": "rendered_scenes", "meshes": "ycb", "scenes": 4,
                        "render": {"objects_per_scene": [3, 3], "width": 320, "height": 240,
                                   "fx": 300.0, "fy": 300.0, "bin_height": 0.05, "pack": False,
                                   "material_looks": True,
-                                  "layouts": ["rigid_on_deformable", "deformable_on_rigid",
-                                              "adjacent", "multi_layer"]}},
+                                  "layouts": ["multi_layer", "rigid_on_deformable"]}},
             "rs": {"kind": "captures", "format": "npz", "glob": "rs/*.npz", "depth_units": "m"},
         },
         "params": {k: p for k, v in PARAMS.items() if (p := _placed(k, v))},

@@ -142,7 +142,7 @@ def test_layout_bootstrap_against_a_loop_and_degenerate_cases():
     sums = np.array([3, 0, 2, 1, 3, 3.0])
     counts = np.full(6, 3.0)
     strata = np.array(["a", "a", "a", "b", "b", "c"])
-    lo, hi = ts.layout_bootstrap(sums, counts, strata, n_resamples=500, rng=np.random.default_rng(7))
+    lo, hi, se = ts.layout_bootstrap(sums, counts, strata, n_resamples=500, rng=np.random.default_rng(7))
     # the same draws, one resample at a time
     rng = np.random.default_rng(7)
     draws = {s: np.flatnonzero(strata == s)[rng.integers(0, (strata == s).sum(), size=(500, (strata == s).sum()))]
@@ -150,9 +150,10 @@ def test_layout_bootstrap_against_a_loop_and_degenerate_cases():
     rates = [sum(sums[draws[s][b]].sum() for s in draws) / sum(counts[draws[s][b]].sum() for s in draws)
              for b in range(500)]
     assert (lo, hi) == tuple(np.quantile(rates, [0.025, 0.975]))
+    assert se == pytest.approx(np.std(rates), rel=1e-12)
     same = ts.layout_bootstrap(np.full(4, 2.0), np.full(4, 3.0), np.array(list("aabb")),
                                n_resamples=200, rng=np.random.default_rng(0))
-    assert same == pytest.approx((2 / 3, 2 / 3))
+    assert same == pytest.approx((2 / 3, 2 / 3, 0.0))
 
 
 def test_study_metrics_and_exact_paired_tests():
@@ -214,3 +215,40 @@ def test_real_frames_take_their_masks_and_the_instance_class_table():
     f.masks = None
     out = tg.run(entry, f, params=TargetParams(), rng=np.random.default_rng(0))
     assert out.table.num_rows == 0 and "no_detections" in out.info
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_variants_equal_a_full_selection_each(seed):
+    """frame_targets re-scores one selection per mask set; each variant's rows must equal a
+    full select_target with that variant's params (an independent computation)."""
+    from graspforge.stages.scene.target_selection import select_target
+
+    rng = np.random.default_rng(seed)
+    f, classes = _stack_frame(bool(seed % 2))
+    f.depth = f.depth + rng.normal(0, 0.002, f.depth.shape).astype(np.float32)
+    dets = detections_from_masks(f.masks, classes, confidence=0.8)
+    base = SelectionParams(tau=0.05 + 0.2 * rng.random())
+    tab = frame_targets(f, dets, TargetParams(selection=base)).to_pandas()
+    depth_mm = np.nan_to_num(f.depth.astype(np.float64) * 1000.0)
+    m = np.stack([d.mask for d in dets])
+    for name in VARIANTS:
+        if name == "highest":
+            continue
+        full = select_target(m, depth_mm, [d.object_class for d in dets], [d.material for d in dets],
+                             [d.confidence for d in dets], variant_params(name, base))
+        rows = tab[tab.variant == name].sort_values("detection")
+        assert rows.score.to_numpy() == pytest.approx(full.score, abs=1e-12), name
+        assert rows.blocked.tolist() == full.blocked.tolist(), name
+        assert rows.block_reason.tolist() == full.block_reason, name
+        assert rows.selected.tolist() == [i == full.target for i in range(len(dets))], name
+
+
+def test_the_study_needs_stacked_layouts():
+    import pyarrow as pa
+
+    from graspforge.stages import BadInput
+
+    idx = pa.table({"frame_id": ["a"], "scene_layout": pa.array([None], type=pa.string())})
+    empty = pa.table({"x": pa.array([], type=pa.int64())})
+    with pytest.raises(BadInput, match="no stacked layout"):
+        ts.run(empty, {"index": idx}, empty, empty, params=ts.TargetStudyParams(), seed=0)

@@ -560,7 +560,11 @@ def select_features(X, y, hard, groups, replicas, *, names, families, params: Se
 
     # 4. inner folds, phase 1 -----------------------------------------------------------------
     t0 = time.perf_counter()
-    inner = group_folds(groups, params.n_inner, seed=_sub_seed(seed, _TAG_INNER))
+    # stratified by whether a scene holds a positive, so that every inner training part sees
+    # both classes whenever two scenes hold positives (rare positives: a few scenes hold them)
+    pos_groups = np.unique(groups[y == 1])
+    inner = group_folds(groups, params.n_inner, seed=_sub_seed(seed, _TAG_INNER),
+                        strata=np.isin(groups, pos_groups))
     n_inner = int(inner.max()) + 1
     for f in range(n_inner):
         yt = y[inner != f]
@@ -754,7 +758,7 @@ def _declare():
                  inputs={"descriptors": Dataset("descriptors"), "candidate_labels": Dataset("candidate_labels"),
                          "replicas": Dataset("replicas", optional=True), "seed": Seed(),
                          "split_seed": Seed("outer-splits"), "map": MapInput()},
-                 outputs=("feature_selection", "subset_curve"), params=ScreeningParams, version=1,
+                 outputs=("feature_selection", "subset_curve"), params=ScreeningParams, version=2,
                  description="nested-fold stability screening and latency-aware subset search (METHODS C)")
 
 

@@ -184,8 +184,9 @@ def frame_outcomes(frame: dict, choices: dict[str, int], cands: pd.DataFrame) ->
 
 
 def layout_bootstrap(sums: np.ndarray, counts: np.ndarray, strata: np.ndarray, *, n_resamples: int,
-                     rng: np.random.Generator, alpha: float = 0.05) -> tuple[float, float]:
-    """Percentile interval of ``Σ sums / Σ counts`` under layout resampling within strata.
+                     rng: np.random.Generator, alpha: float = 0.05) -> tuple[float, float, float]:
+    """Percentile interval and standard error of ``Σ sums / Σ counts`` under layout resampling
+    within strata.
 
     Parameters
     ----------
@@ -193,6 +194,12 @@ def layout_bootstrap(sums: np.ndarray, counts: np.ndarray, strata: np.ndarray, *
         Per layout: successes and frames.
     strata : (L,)
         Layout type of each layout.
+
+    Returns
+    -------
+    lo, hi, se : float
+        The ``alpha/2`` and ``1 − alpha/2`` quantiles of the resampled rates, and their
+        standard deviation (the bootstrap standard error).
     """
     tot_s = np.zeros(n_resamples)
     tot_c = np.zeros(n_resamples)
@@ -203,7 +210,7 @@ def layout_bootstrap(sums: np.ndarray, counts: np.ndarray, strata: np.ndarray, *
         tot_c += counts[draw].sum(axis=1)
     rate = tot_s / np.maximum(tot_c, 1)
     lo, hi = np.quantile(rate, [alpha / 2, 1 - alpha / 2])
-    return float(lo), float(hi)
+    return float(lo), float(hi), float(rate.std())
 
 
 def run(targets, frames, candidates, candidate_labels, *, params: TargetStudyParams, seed: int):
@@ -211,10 +218,15 @@ def run(targets, frames, candidates, candidate_labels, *, params: TargetStudyPar
     ``target_comparisons``."""
     from graspforge.stage import DatasetOutput
 
+    from graspforge.stages.common.errors import BadInput
+
     t = targets.to_pandas()
     idx = frames["index"]
     fr = ([r for r in idx.to_pylist() if r.get("scene_layout")]
           if "scene_layout" in idx.column_names else [])
+    if not fr:
+        raise BadInput("no stacked layout in this run (the study needs rendered scenes with "
+                       "render.layout or render.layouts, e.g. catalog/targets.yaml)")
     cd = candidates.select(["candidate_id", "frame_id", "object_index", "score"]).to_pandas()
     lb = candidate_labels.select(["candidate_id", "feasible"]).to_pandas()
     cd = cd.merge(lb, on="candidate_id", how="left")
@@ -273,12 +285,12 @@ def _metrics(out: pd.DataFrame, p: TargetStudyParams, seed: int):
                     s, c = _per_layout(out, method, metric, layouts)
                     s, c = s[keep], c[keep]
                     rng = seeding.rng(seed, "target_study", "bootstrap", method, lt, metric)
-                    lo, hi = layout_bootstrap(s, c, strata[keep], n_resamples=int(p.n_resamples), rng=rng)
+                    lo, hi, se = layout_bootstrap(s, c, strata[keep], n_resamples=int(p.n_resamples), rng=rng)
                     value = float(s.sum() / max(c.sum(), 1))
                     if method == "ours":
                         ours[(lt, metric)] = value
                     metrics.append({"method": method, "section": table, "layout_type": lt, "metric": metric,
-                                    "value": value, "lo": lo, "hi": hi, "n_frames": int(c.sum()),
+                                    "value": value, "lo": lo, "hi": hi, "se": se, "n_frames": int(c.sum()),
                                     "n_layouts": int(keep.sum()),
                                     "difference": (value - ours[(lt, metric)]
                                                    if table != "main" and (lt, metric) in ours else None),

@@ -648,3 +648,41 @@ def select_target(masks: np.ndarray, depth_mm: np.ndarray, classes, materials, c
                      C=conf, M=mscore, deformable=s, rigid_like=g, above=risk.above,
                      overlap_px=risk.overlap_px, blocked=blocked, block_reason=list(risk.reason),
                      score=S, target=target)
+
+
+#: The :class:`SelectionParams` fields :func:`reselect` may change (weights, τ, the block).
+RESELECT_FIELDS = frozenset({"w_C", "w_E", "w_B", "w_M", "w_O", "w_A", "w_P", "tau", "use_block"})
+
+
+def reselect(sel: Selection, params: SelectionParams) -> Selection:
+    """The :class:`Selection` that :func:`select_target` would return with ``params``, from one
+    computed with params that differ only in :data:`RESELECT_FIELDS` (the weights, ``tau``,
+    ``use_block``): the masks, terms, ρ and the above relation do not depend on them, so only
+    the score, the block, its reasons and the target are recomputed (the ablation and
+    sensitivity variants of METHODS I5 cost one score each, not one selection each).
+
+    Parameters
+    ----------
+    sel : Selection
+        Computed by :func:`select_target` with params equal to ``params`` outside
+        :data:`RESELECT_FIELDS`.
+    params : SelectionParams
+    """
+    from dataclasses import replace as _replace
+
+    n = len(sel.score)
+    S = (params.w_C * sel.C + params.w_E * sel.E + params.w_B * sel.B + params.w_M * sel.M
+         - params.w_O * sel.O - params.w_A * sel.A - params.w_P * sel.P)
+    pressers = sel.above & sel.rigid_like[None, :] if n else np.zeros((0, 0), dtype=bool)
+    blocked = sel.deformable & pressers.any(axis=1) & (sel.rho > params.tau) if n else np.zeros(0, bool)
+    if not params.use_block:
+        blocked = np.zeros(n, dtype=bool)
+    reason = [(f"deformable under rigid-like candidate(s) "
+               f"{', '.join(str(j) for j in np.flatnonzero(pressers[i]))} "
+               f"(rho {sel.rho[i]:.3f} > {params.tau:.2f})") if blocked[i] else ""
+              for i in range(n)]
+    if n == 0 or bool(np.all(blocked)):
+        target = -1
+    else:
+        target = int(np.argmax(np.where(blocked, -np.inf, S)))
+    return _replace(sel, score=S, blocked=blocked, block_reason=reason, target=target)

@@ -38,7 +38,7 @@ from graspforge.stage import Entry, Loaded, Rng, Stage, UnitOutput
 from graspforge.stages.scene.detections import (DetectorParams, detections_from_masks,
                                                 simulate_detections)
 from graspforge.stages.scene.rgbd import Frame
-from graspforge.stages.scene.target_selection import SelectionParams, select_target
+from graspforge.stages.scene.target_selection import SelectionParams, reselect, select_target
 
 __all__ = ["TargetParams", "VARIANTS", "variant_params", "frame_targets", "run", "STAGE"]
 
@@ -124,16 +124,19 @@ def frame_targets(frame: Frame, dets: list, params: TargetParams, source: str = 
     conf = np.array([d.confidence for d in dets], dtype=np.float64)
     object_ids = {k: o.object_id for k, o in enumerate(frame.objects, start=1)}
     names = VARIANTS if params.variants else ("ours", "highest")
+    # two selections (refined and raw masks); every other variant only re-scores the refined one
+    base = select_target(masks, depth_mm, classes, materials, conf, params.selection)
+    raw = select_target(masks, depth_mm, classes, materials, conf,
+                        replace(params.selection, refine=False))
     rows: list[dict] = []
     for name in names:
         if name == "highest":
-            sel = select_target(masks, depth_mm, classes, materials, conf,
-                                replace(params.selection, refine=False, use_block=False))
+            sel = reselect(raw, replace(params.selection, use_block=False))
             z = np.where(np.isfinite(sel.z_mm), sel.z_mm, np.inf)
             target = int(np.argmin(z)) if len(dets) and np.isfinite(z).any() else -1
         else:
-            sel = select_target(masks, depth_mm, classes, materials, conf,
-                                variant_params(name, params.selection))
+            sel = (base if name == "ours" else raw if name == "no_refinement"
+                   else reselect(base, variant_params(name, params.selection)))
             target = int(sel.target)
         rows += _rows(frame.frame_id, source, name, dets, sel, target, object_ids)
     return pa.Table.from_pylist(rows, schema=TARGETS.schema)
