@@ -156,11 +156,11 @@ def _examples(run) -> str:
                     ax.add_patch(FancyArrowPatch(cent[j], cent[int(s)], arrowstyle="->", color="yellow",
                                                  mutation_scale=8, lw=1.0))
         o = out[out.frame_id == fid].set_index("method")
-        for m in _METHODS:
+        for dx, m in zip((-9, 0, 9), _METHODS):  # side by side: two methods may pick one target
             if m in o.index and int(o.loc[m, "target_label"]) in cent:
                 mk, c = _MARK[m]
                 x, y = cent[int(o.loc[m, "target_label"])]
-                ax.plot([x], [y - 10], mk, color=c, ms=7, mec="black", mew=0.5)
+                ax.plot([x + dx], [y - 10], mk, color=c, ms=7, mec="black", mew=0.5)
         vv, uu = np.nonzero(masks > 0)
         if len(vv):  # crop to the objects (a margin of 20 px)
             ax.set_xlim(max(uu.min() - 20, 0) - 0.5, min(uu.max() + 20, masks.shape[1] - 1) + 0.5)
