@@ -61,6 +61,17 @@ room for the rest. An object that cannot be placed is **dropped** (no stacking):
 ``Frame.objects[k - 1]``. Every placed object rests on the table: the minimum z of its posed
 hull is exactly ``table_z``.
 
+Stacked layouts (METHODS I1, ``layout`` other than ``"scatter"``): objects rest on what lies
+beneath them and procedural deformable sheets (cloth, glove, mask) join the scene, placed by
+:func:`.stacking.build_stacked` (a height-field drop; its docstring has the rules and the draw
+order, which replaces the two placement steps above). ``SceneObject.rests_on`` holds the
+support graph, ``Frame.sheets`` the sheets' meshes, ``frame.info["layout"]`` the type. With
+``layout_seed`` set, the light and the placement draw from their own generator (trials of one
+layout share them) and the scene's generator only feeds the noise. With ``material_looks``
+(off by default) the albedo and texture follow each object's material
+(:func:`material_look`) and metal pixels lose their depth under a strong highlight
+(``metal_glare``, no draw).
+
 Image formation
 ---------------
 One batched embree ray cast per frame (all H·W pixels, one ray through each pixel centre)
