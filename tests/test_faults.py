@@ -237,6 +237,9 @@ def _assert_workers_left(cluster: dict, n_workers: int, nanny: bool) -> None:
 # rectangle_forest of its rendered scenes)
 SCENE_DATASET_STAGES = ["grasp_coverage", "cornell_export", "pfc_forest", "screening", "forest", "evaluation",
                         "rectangle_forest"]
+#: dataset stages this catalog skips with a reason: no missing-depth sweep (off by default), no
+#: stacked layout
+SKIPPED_DATASET_STAGES = ["transparent_study", "target_study"]
 
 
 @pytest.fixture(scope="module")
@@ -317,8 +320,10 @@ def test_worker_sigkilled_in_the_scene_model_stages_the_run_completes_to_the_cle
     m = _committed_manifest(store)
     assert m["committed"] and m["cluster"]["workers"] == n_workers
     _assert_workers_left(m["cluster"], n_workers, nanny)
-    assert sorted(m["dataset_stages"]) == sorted(SCENE_DATASET_STAGES)
-    for s, st in m["dataset_stages"].items():
+    assert sorted(m["dataset_stages"]) == sorted(SCENE_DATASET_STAGES + SKIPPED_DATASET_STAGES)
+    assert all(m["dataset_stages"][s]["status"] == "skipped" for s in SKIPPED_DATASET_STAGES)
+    for s in SCENE_DATASET_STAGES:
+        st = m["dataset_stages"][s]
         assert st["status"] == "ok" and not st["cached"], (s, st)
     assert m["quarantine"] == []
     assert not list(store.rglob(".tmp-*"))
