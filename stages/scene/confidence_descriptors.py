@@ -12,8 +12,8 @@ registry is :data:`graspforge.schemas.confidence_descriptors.CONFIDENCE_REGISTRY
 - **c** cues read from ``c`` and ``filled`` only.
 
 Conventions (window, sample and contact geometry are those of :mod:`.descriptors`, whose
-private helpers ``_geometry``, ``_roi``, ``_Integral``, ``_first_true`` and ``_angle`` are
-used here):
+private helpers ``_geometry``, ``_roi``, ``_Integral``, ``_first_true``, ``_run_extent`` and
+``_angle`` are used here):
 
 - **Weights.** ``ω = c`` (w) or ``1`` (f) where ``d̂`` is finite, ``0`` where it is NaN;
   NaN confidence counts as 0 and ``c`` is clipped to ``[0, 1]``.
@@ -68,7 +68,7 @@ from graspforge.schemas.descriptors import RADII_PX
 from graspforge.stages.common.gripper import FRANKA_PANDA, GripperSpec
 from graspforge.stages.common.tables import table
 from graspforge.stages.scene.candidates import backproject, project
-from graspforge.stages.scene.descriptors import (_FILL_RADII, DescriptorParams, _angle, _first_true,
+from graspforge.stages.scene.descriptors import (_FILL_RADII, DescriptorParams, _angle, _first_true, _run_extent,
                                                  _geometry, _Integral, _roi)
 from graspforge.stages.scene.rgbd import Frame
 
@@ -318,14 +318,7 @@ def _group_wf(prefix: str, K, depth, weight, roi, g, p: ConfidenceDescriptorPara
     Qe = backproject(K, xu, xv, ze)
     below = np.einsum("csk,ck->cs", Qe - Q[:, mid][:, None, :], g.a)
     inside = on & (below < p.seg_tolerance_m)
-    em = E // 2
-    inside[:, em] = True
-    right_out, rf = _first_true(~inside[:, em:])
-    left_out, lf = _first_true(~inside[:, em::-1])
-    n_right = np.where(rf, right_out - 1, E - 1 - em)
-    n_left = np.where(lf, left_out - 1, em)
-    step = 2 * p.extent_half_m / (E - 1)
-    extent = np.minimum((n_right + n_left + 1) * step, 2 * p.extent_half_m)
+    extent = _run_extent(inside, p.extent_half_m)
     out["extent_ratio"] = extent / g.opening
     return {f"{prefix}_{k}": v for k, v in out.items()}
 

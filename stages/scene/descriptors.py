@@ -850,6 +850,21 @@ def _first_true(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.argmax(mask, axis=1), mask.any(axis=1)
 
 
+def _run_extent(inside: np.ndarray, extent_half_m: float) -> np.ndarray:
+    """Length (m) of the run of ``inside`` samples (C, E) through the middle sample, the
+    samples ``2·extent_half_m/(E − 1)`` apart, at most ``2·extent_half_m``; the middle sample
+    counts as inside."""
+    E = inside.shape[1]
+    em = E // 2
+    inside[:, em] = True
+    right_out, rf = _first_true(~inside[:, em:])
+    left_out, lf = _first_true(~inside[:, em::-1])
+    n_right = np.where(rf, right_out - 1, E - 1 - em)
+    n_left = np.where(lf, left_out - 1, em)
+    step = 2 * extent_half_m / (E - 1)
+    return np.minimum((n_right + n_left + 1) * step, 2 * extent_half_m)
+
+
 def _group_q(frame: Frame, dep: _Depth, g: _Geo, p: DescriptorParams) -> dict[str, np.ndarray]:
     out = {}
     C = len(g.u)
@@ -887,7 +902,6 @@ def _group_q(frame: Frame, dep: _Depth, g: _Geo, p: DescriptorParams) -> dict[st
     on = ((eu > -0.5) & (eu < dep.w - 0.5) & (ev > -0.5) & (ev < dep.h - 0.5))
     iu = np.clip(np.rint(np.nan_to_num(eu)), 0, dep.w - 1).astype(np.int64)
     iv = np.clip(np.rint(np.nan_to_num(ev)), 0, dep.h - 1).astype(np.int64)
-    em = E // 2
     if frame.masks is not None:
         masks = np.asarray(frame.masks)
         own = np.where(g.obj > 0, g.obj, masks[g.iv, g.iu])
@@ -897,13 +911,7 @@ def _group_q(frame: Frame, dep: _Depth, g: _Geo, p: DescriptorParams) -> dict[st
         Qe = dep.points(iu, iv)
         below = np.einsum("csk,ck->cs", Qe - ps[:, None, :], g.a)
         inside = on & (below < p.seg_tolerance_m)
-    inside[:, em] = True
-    right_out, rf = _first_true(~inside[:, em:])
-    left_out, lf = _first_true(~inside[:, em::-1])
-    n_right = np.where(rf, right_out - 1, E - 1 - em)
-    n_left = np.where(lf, left_out - 1, em)
-    step = 2 * p.extent_half_m / (E - 1)
-    extent = np.minimum((n_right + n_left + 1) * step, 2 * p.extent_half_m)
+    extent = _run_extent(inside, p.extent_half_m)
     out["q_extent"] = extent
     out["q_extent_margin"] = g.opening - extent
     out["q_extent_ratio"] = extent / g.opening

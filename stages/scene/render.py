@@ -507,8 +507,8 @@ class RenderParams:
                     or self.layout_seed < 0:
                 raise ValueError(f"layout_seed must be a non-negative integer, got {self.layout_seed!r}")
             object.__setattr__(self, "layout_seed", int(self.layout_seed))
-        if int(self.sheet_grid) < 4:
-            raise ValueError(f"sheet_grid must be >= 4, got {self.sheet_grid!r}")
+        if int(self.sheet_grid) < 8:  # coarser grids leave a glove's or mask's outline no cell
+            raise ValueError(f"sheet_grid must be >= 8, got {self.sheet_grid!r}")
         fa = tuple(float(x) for x in self.fold_amplitude_m)
         if len(fa) != 2 or not 0.0 <= fa[0] <= fa[1]:
             raise ValueError(f"fold_amplitude_m must be (lo, hi) with 0 <= lo <= hi, got {fa!r}")
@@ -635,6 +635,20 @@ class _EmbreeScene:
                      indices=np.ascontiguousarray(faces, dtype=np.int32))
 
 
+def _first_hits(isect, tab, o, d):
+    """Embree's first hit of each ray, the distance recomputed in float64 and the hit face's
+    normal; rays that miss (or hit behind the origin) get ``tri = −1``, ``t = NaN``.
+
+    ``o`` and ``d``: 3 planar component arrays (origins, directions). Returns ``tri`` int64,
+    ``t`` float64 and ``nrm`` (3 planar arrays)."""
+    tri = np.asarray(first_hit_faces(isect, o, d), dtype=np.int64)
+    t, _, nrm = hit_distance(tab, tri, o, d)
+    miss = (tri < 0) | ~np.isfinite(t) | (t <= 0)
+    tri[miss] = -1
+    t[miss] = np.nan
+    return tri, t, nrm
+
+
 def _cast_pixels(isect, tab, K, cam_to_base, width, height):
     """One ray per pixel from the camera centre: hit triangle, camera depth, hit data.
 
@@ -648,11 +662,7 @@ def _cast_pixels(isect, tab, K, cam_to_base, width, height):
     d = tuple(np.ascontiguousarray(db[:, i]) for i in range(3))
     n = len(dc)
     o = tuple(np.broadcast_to(c[i], (n,)) for i in range(3))
-    tri = np.asarray(first_hit_faces(isect, o, d), dtype=np.int64)
-    t, _, nrm = hit_distance(tab, tri, o, d)
-    miss = (tri < 0) | ~np.isfinite(t) | (t <= 0)
-    tri[miss] = -1
-    t[miss] = np.nan
+    tri, t, nrm = _first_hits(isect, tab, o, d)
     depth = t * dc[:, 2]
     return tri, depth, t, d, nrm
 
@@ -1483,11 +1493,7 @@ def _behind(placed, trans_ids, tsel, d, nrm, cam, params: RenderParams, light, b
     ds = tuple(np.ascontiguousarray(x[tsel]) for x in d)
     n = len(tsel)
     o = tuple(np.broadcast_to(c[i], (n,)) for i in range(3))
-    tri_b = np.asarray(first_hit_faces(isect_b, o, ds), dtype=np.int64)
-    t_b, _, nrm_b = hit_distance(tab_b, tri_b, o, ds)
-    miss = (tri_b < 0) | ~np.isfinite(t_b) | (t_b <= 0)
-    tri_b[miss] = -1
-    t_b[miss] = np.nan
+    tri_b, t_b, nrm_b = _first_hits(isect_b, tab_b, o, ds)
     axis = cam[:3, 2]
     dz = ds[0] * axis[0] + ds[1] * axis[1] + ds[2] * axis[2]
     label_b = np.where(tri_b >= 0, owner_b[np.maximum(tri_b, 0)], 0).astype(np.int16)

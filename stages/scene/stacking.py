@@ -199,17 +199,14 @@ def _cast(scene, origins: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray
     """Distance to the first hit along ``direction`` (NaN: miss) and the hit face's label."""
     from types import SimpleNamespace
 
-    from graspforge.stages.common.geometry import first_hit_faces, hit_distance
+    from graspforge.stages.scene.render import _first_hits
 
     emb, tab, lab = scene
     n = len(origins)
     o = tuple(np.ascontiguousarray(origins[:, i]) for i in range(3))
     d = tuple(np.full(n, float(direction[i])) for i in range(3))
-    tri = np.asarray(first_hit_faces(SimpleNamespace(_scene=emb), o, d), dtype=np.int64)
-    t, _, _ = hit_distance(tab, tri, o, d)
-    miss = (tri < 0) | ~np.isfinite(t) | (t < 0)
-    t = np.where(miss, np.nan, t)
-    return t, np.where(miss, -1, lab[np.maximum(tri, 0)])
+    tri, t, _ = _first_hits(SimpleNamespace(_scene=emb), tab, o, d)
+    return t, np.where(tri < 0, -1, lab[np.maximum(tri, 0)])
 
 
 # --------------------------------------------------------------------------- placement
@@ -411,18 +408,18 @@ def _place_sheet(world, params, rng, mode, target, boxes, bin_lo, bin_hi, n_shee
             xy = local @ R2.T + c
             H, owner = world.top(xy.reshape(-1, 2))
             H = H.reshape(g, g)
-            z = _drape(H)
+            drape = _drape(H)
             # folds: two ridge families in the sheet's own frame
             amp_lo, amp_hi = params.fold_amplitude_m
             lam = 0.03 + 0.03 * fold[2]
-            f = np.zeros_like(z)
+            f = np.zeros_like(drape)
             for j, ang in enumerate((fold[0] * math.pi, fold[0] * math.pi + 0.5 * math.pi + 0.6 * (fold[1] - 0.5))):
                 dirn = np.array([math.cos(ang), math.sin(ang)])
                 amp = amp_lo + (amp_hi - amp_lo) * fold[3 + j]
                 f += amp * np.maximum(0.0, np.sin(2 * math.pi * (local @ dirn) / lam + 2 * math.pi * fold[5] * (j + 1)))
-            z = z + float(params.sheet_thickness_m) + f
+            z = drape + float(params.sheet_thickness_m) + f
             inside = sheet_outline(kind, u, v)
-            touch = (z - float(params.sheet_thickness_m) - f - H.reshape(g, g) <= CONTACT_M) & inside
+            touch = (drape - H <= CONTACT_M) & inside
             rests = tuple(sorted({int(k) for k in owner.reshape(g, g)[touch] if k > 0}))
             if mode == "on" and target not in rests:
                 continue
